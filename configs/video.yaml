@@ -1,0 +1,11 @@
+# Smartphone video (the paper's "Pixel video" modality): 1080p, ~2 minutes, handheld.
+frames:
+  target_frames: 150
+  window_s: 1.0
+sfm:
+  max_image_size: 1600
+  matcher: poses
+dense:
+  max_image_size: 960
+  num_views: 40
+  voxel_mm: 1.0

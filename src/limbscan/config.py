@@ -1,0 +1,329 @@
+"""Typed configuration: one frozen dataclass per stage inside one pipeline config.
+
+Defaults live here, in code. Presets in ``configs/*.yaml`` (shipped inside the
+package as ``limbscan/presets``) are overlays; a scan's ``scan.yaml`` ``config:``
+section and ``--config FILE`` are laid over them in that order. Every overlay is
+checked strictly: an unknown key or a value of the wrong type is a
+:class:`~limbscan.errors.ConfigError` naming the key and the file.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+import types
+import typing
+from dataclasses import dataclass, field
+from importlib import resources
+from pathlib import Path
+from typing import Any, Literal, TypeVar, get_args, get_origin
+
+import yaml
+
+from limbscan.errors import ConfigError
+
+T = TypeVar("T")
+
+PRESETS = ("video", "photo", "fullframe", "fast", "ci")
+
+
+@dataclass(frozen=True)
+class FramesConfig:
+    """Stage A: frame extraction and sharpness-based selection."""
+
+    target_frames: int = 150
+    """Number of frames to keep from a video (well spread over time)."""
+    min_frames: int = 20
+    """Fewer sharp frames than this is an error."""
+    window_s: float = 1.0
+    """Length of the moving window (seconds) for the local sharpness threshold."""
+    window_quantile: float = 0.5
+    """A frame must be at least this quantile of sharpness within its window."""
+    score_width: int = 480
+    """Width (px) of the grey image the Laplacian variance is computed on."""
+    max_side: int = 0
+    """Downscale selected frames so the longer side is at most this (0: keep)."""
+    still_blur_ratio: float = 0.35
+    """Stills sharper than this fraction of the median sharpness are kept."""
+    allow_mixed: bool = False
+    """Accept several videos, or videos mixed with stills, in one scan folder."""
+
+
+@dataclass(frozen=True)
+class MasksConfig:
+    """Stage B: foreground masks (limb and marker base)."""
+
+    backend: Literal["onnx", "grabcut"] = "onnx"
+    """Segmentation backend: an ONNX salient-object model, or GrabCut with no weights."""
+    model: str = "u2netp"
+    """Model name in the models folder (u2netp, u2net) or a path to an .onnx file."""
+    input_size: int = 320
+    """Square input size of the ONNX model."""
+    threshold: float = 0.5
+    """Threshold on the min-max normalised model output."""
+    refine: Literal["none", "grabcut"] = "none"
+    """Refine the model's mask with GrabCut seeded from it."""
+    use_markers: bool = True
+    """Use detected ArUco markers to crop and to keep only the object on the base."""
+
+
+@dataclass(frozen=True)
+class MarkersConfig:
+    """Stage C: ArUco marker map and camera poses."""
+
+    min_frames: int = 5
+    """Markers must be seen in at least this many frames."""
+    min_tags_per_frame: int = 1
+    """Frames seeing fewer tags are not used for the map."""
+    loss: Literal["linear", "huber", "soft_l1", "cauchy"] = "huber"
+    """Robust loss of the joint bundle adjustment."""
+    loss_scale_px: float = 1.0
+    """Scale of the robust loss, in pixels."""
+    max_frame_rms_px: float = 3.0
+    """Frames whose corner reprojection RMS exceeds this after optimisation are dropped."""
+
+
+@dataclass(frozen=True)
+class SfmConfig:
+    """Stage D: Structure-from-Motion with pycolmap."""
+
+    max_image_size: int = 1600
+    """SIFT extraction image size (longer side, px)."""
+    max_num_features: int = 8192
+    """SIFT features per image."""
+    matcher: Literal["exhaustive", "poses", "sequential"] = "poses"
+    """exhaustive (all pairs), poses (pairs from marker-map view overlap) or sequential."""
+    pose_neighbours: int = 20
+    """Neighbours per image for the poses/sequential matchers."""
+    min_registered_fraction: float = 0.8
+    """A model registering fewer frames than this fraction is a failure."""
+    max_alignment_residual_mm: float = 3.0
+    """Median camera-centre residual allowed after Sim3 alignment to the marker frame."""
+
+
+@dataclass(frozen=True)
+class DenseConfig:
+    """Stage E: dense reconstruction."""
+
+    backend: Literal["auto", "builtin", "openmvs"] = "auto"
+    """Dense backend; auto picks OpenMVS when its binaries are on PATH."""
+    max_image_size: int = 960
+    """Depth maps are computed at this longer side (px)."""
+    num_views: int = 40
+    """Reference views that get a depth map."""
+    voxel_mm: float = 1.0
+    """TSDF voxel size (mm)."""
+    openmvs_resolution_level: int = 1
+    """OpenMVS --resolution-level (each level halves the image size)."""
+    openmvs_max_resolution: int = 2560
+    """OpenMVS --max-resolution (px)."""
+
+
+@dataclass(frozen=True)
+class SmoothConfig:
+    """Stage F: clean-up and surface-preserving smoothing."""
+
+    iterations: int = 20
+    """Iterations of surface-preserving Laplacian smoothing (paper: 20)."""
+    angle_deg: float = 90.0
+    """Maximum normal angle (degrees) of the smoothing (paper: 90)."""
+    min_component_fraction: float = 0.05
+    """Connected pieces smaller than this fraction of the faces are removed."""
+    max_hole_edges: int = 200
+    """Holes bounded by at most this many edges are closed."""
+    base_margin_mm: float = 1.0
+    """Everything below this height above the marker plane is removed."""
+
+
+@dataclass(frozen=True)
+class MeasureConfig:
+    """Stage measure: ROI, volume, perimeters."""
+
+    n_slices: int = 10
+    """Axial slices at the centres of equal intervals of the ROI."""
+    axis: Literal["base-normal", "principal"] = "base-normal"
+    """Limb axis: the marker-plane normal, or the principal axis of the mesh."""
+
+
+@dataclass(frozen=True)
+class RuntimeConfig:
+    """Execution settings that never change a result (not part of stage hashes)."""
+
+    threads: int = 1
+    """Threads for OpenMP/COLMAP/Open3D work (1 is fastest on 2 shared cores)."""
+
+
+@dataclass(frozen=True)
+class PipelineConfig:
+    """The whole pipeline's configuration."""
+
+    frames: FramesConfig = field(default_factory=FramesConfig)
+    masks: MasksConfig = field(default_factory=MasksConfig)
+    markers: MarkersConfig = field(default_factory=MarkersConfig)
+    sfm: SfmConfig = field(default_factory=SfmConfig)
+    dense: DenseConfig = field(default_factory=DenseConfig)
+    smooth: SmoothConfig = field(default_factory=SmoothConfig)
+    measure: MeasureConfig = field(default_factory=MeasureConfig)
+    runtime: RuntimeConfig = field(default_factory=RuntimeConfig)
+
+
+# --------------------------------------------------------------------------- loading
+
+
+def _type_name(tp: Any) -> str:
+    if get_origin(tp) is Literal:
+        return " | ".join(repr(a) for a in get_args(tp))
+    return getattr(tp, "__name__", str(tp))
+
+
+def _coerce(value: Any, tp: Any, key: str, source: str) -> Any:
+    """Check ``value`` against the annotation ``tp`` and return it (tuples for lists)."""
+    origin = get_origin(tp)
+    if dataclasses.is_dataclass(tp) and isinstance(tp, type):
+        if not isinstance(value, dict):
+            raise ConfigError(f"{source}: '{key}' must be a mapping, got {value!r}")
+        return overlay(tp(), value, source, prefix=f"{key}.")
+    if origin is Literal:
+        if value not in get_args(tp):
+            raise ConfigError(f"{source}: '{key}' must be one of {_type_name(tp)}, got {value!r}")
+        return value
+    if origin in (typing.Union, types.UnionType):
+        args = get_args(tp)
+        if value is None and type(None) in args:
+            return None
+        errors = []
+        for arg in args:
+            if arg is type(None):
+                continue
+            try:
+                return _coerce(value, arg, key, source)
+            except ConfigError as exc:
+                errors.append(exc)
+        raise ConfigError(f"{source}: '{key}' has the wrong type: got {value!r}")
+    if origin is tuple:
+        args = get_args(tp)
+        if not isinstance(value, list | tuple):
+            raise ConfigError(f"{source}: '{key}' must be a list, got {value!r}")
+        if len(args) == 2 and args[1] is Ellipsis:
+            return tuple(_coerce(v, args[0], f"{key}[{i}]", source) for i, v in enumerate(value))
+        if len(value) != len(args):
+            raise ConfigError(f"{source}: '{key}' must have {len(args)} items, got {value!r}")
+        return tuple(_coerce(v, a, f"{key}[{i}]", source) for i, (v, a) in
+                     enumerate(zip(value, args, strict=True)))
+    if origin is dict or tp is dict:
+        if not isinstance(value, dict):
+            raise ConfigError(f"{source}: '{key}' must be a mapping, got {value!r}")
+        return dict(value)
+    if tp is bool:
+        if not isinstance(value, bool):
+            raise ConfigError(f"{source}: '{key}' must be true or false, got {value!r}")
+        return value
+    if tp is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ConfigError(f"{source}: '{key}' must be an integer, got {value!r}")
+        return value
+    if tp is float:
+        if isinstance(value, bool) or not isinstance(value, int | float):
+            raise ConfigError(f"{source}: '{key}' must be a number, got {value!r}")
+        return float(value)
+    if tp is str:
+        if not isinstance(value, str):
+            raise ConfigError(f"{source}: '{key}' must be a string, got {value!r}")
+        return value
+    if tp is Any:
+        return value
+    raise ConfigError(f"{source}: '{key}' has an unsupported type {tp!r}")
+
+
+def overlay(base: T, data: dict[str, Any], source: str, prefix: str = "") -> T:
+    """Return ``base`` (a dataclass instance) with ``data`` laid over it, strictly."""
+    if not isinstance(data, dict):
+        raise ConfigError(f"{source}: expected a mapping at '{prefix or 'top level'}'")
+    cls = type(base)
+    hints = typing.get_type_hints(cls)
+    fields = {f.name for f in dataclasses.fields(cls)}  # type: ignore[arg-type]
+    changes: dict[str, Any] = {}
+    for key, value in data.items():
+        full = f"{prefix}{key}"
+        if key not in fields:
+            known = ", ".join(sorted(fields))
+            raise ConfigError(f"{source}: unknown key '{full}' (known: {known})")
+        tp = hints[key]
+        current = getattr(base, key)
+        if dataclasses.is_dataclass(current) and isinstance(value, dict):
+            changes[key] = overlay(current, value, source, prefix=f"{full}.")
+        else:
+            changes[key] = _coerce(value, tp, full, source)
+    return dataclasses.replace(base, **changes)  # type: ignore[type-var]
+
+
+def from_dict(cls: type[T], data: dict[str, Any] | None, source: str) -> T:
+    """Build ``cls`` from defaults with ``data`` laid over them."""
+    return overlay(cls(), data or {}, source)
+
+
+def load_yaml(path: Path) -> dict[str, Any]:
+    """Read a YAML mapping; a syntax error or a non-mapping is a ConfigError."""
+    try:
+        text = Path(path).read_text(encoding="utf-8")
+    except OSError as exc:
+        raise ConfigError(f"cannot read {path}: {exc.strerror}") from exc
+    try:
+        data = yaml.safe_load(text)
+    except yaml.YAMLError as exc:
+        raise ConfigError(f"{path}: invalid YAML: {' '.join(str(exc).split())}") from exc
+    if data is None:
+        return {}
+    if not isinstance(data, dict):
+        raise ConfigError(f"{path}: expected a mapping at the top level")
+    return data
+
+
+def preset_dir() -> Path:
+    """Folder of the preset YAMLs: ``$LIMBSCAN_CONFIG_DIR``, the checkout's ``configs/``,
+    or the copy shipped inside the package."""
+    env = os.environ.get("LIMBSCAN_CONFIG_DIR")
+    if env:
+        return Path(env)
+    checkout = Path(__file__).resolve().parents[2] / "configs"
+    if (checkout / "video.yaml").is_file():
+        return checkout
+    return Path(str(resources.files("limbscan") / "presets"))
+
+
+def preset_path(name: str) -> Path:
+    """Path of a shipped preset YAML."""
+    if name not in PRESETS:
+        raise ConfigError(f"unknown preset '{name}' (known: {', '.join(PRESETS)})")
+    return preset_dir() / f"{name}.yaml"
+
+
+def load_preset(name: str) -> PipelineConfig:
+    path = preset_path(name)
+    return from_dict(PipelineConfig, load_yaml(path), str(path))
+
+
+def build_config(
+    preset: str,
+    scan_overrides: dict[str, Any] | None = None,
+    scan_source: str = "scan.yaml",
+    config_file: Path | None = None,
+) -> PipelineConfig:
+    """Defaults < preset < scan.yaml ``config:`` < ``--config FILE``."""
+    cfg = load_preset(preset)
+    if scan_overrides:
+        cfg = overlay(cfg, scan_overrides, f"{scan_source} (config:)")
+    if config_file is not None:
+        cfg = overlay(cfg, load_yaml(config_file), str(config_file))
+    return cfg
+
+
+def to_dict(obj: Any) -> Any:
+    """Plain, JSON-ready dict of a config dataclass (tuples become lists)."""
+    if dataclasses.is_dataclass(obj) and not isinstance(obj, type):
+        return {f.name: to_dict(getattr(obj, f.name)) for f in dataclasses.fields(obj)}
+    if isinstance(obj, tuple | list):
+        return [to_dict(v) for v in obj]
+    if isinstance(obj, dict):
+        return {k: to_dict(v) for k, v in obj.items()}
+    return obj

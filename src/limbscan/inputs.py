@@ -1,0 +1,219 @@
+"""The input contract of a scan folder.
+
+A scan folder holds one video (mp4/mov/mkv/avi) or a set of stills
+(jpg/jpeg/png, at the top level or in ``photos/``), a ``camera.yaml`` with the
+intrinsics, and optionally a ``scan.yaml`` (markers, limb type, ROI, config
+overrides). The pipeline only ever reads it.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+
+from limbscan.config import from_dict, load_yaml
+from limbscan.errors import ConfigError, InputError
+
+VIDEO_SUFFIXES = (".mp4", ".mov", ".mkv", ".avi", ".m4v")
+STILL_SUFFIXES = (".jpg", ".jpeg", ".png")
+
+
+@dataclass(frozen=True)
+class CameraIntrinsics:
+    """Pinhole intrinsics in OpenCV's convention (pixel centres at integers)."""
+
+    model: Literal["PINHOLE", "OPENCV"] = "PINHOLE"
+    """PINHOLE (no distortion) or OPENCV (k1 k2 p1 p2 [k3])."""
+    width: int = 0
+    height: int = 0
+    fx: float = 0.0
+    fy: float = 0.0
+    cx: float = 0.0
+    cy: float = 0.0
+    k1: float = 0.0
+    k2: float = 0.0
+    p1: float = 0.0
+    p2: float = 0.0
+    k3: float = 0.0
+
+    @property
+    def K(self) -> np.ndarray:
+        return np.array([[self.fx, 0.0, self.cx], [0.0, self.fy, self.cy], [0.0, 0.0, 1.0]])
+
+    @property
+    def dist(self) -> np.ndarray:
+        return np.array([self.k1, self.k2, self.p1, self.p2, self.k3])
+
+    @property
+    def has_distortion(self) -> bool:
+        return self.model == "OPENCV" and bool(np.any(self.dist != 0.0))
+
+    def scaled(self, width: int, height: int) -> CameraIntrinsics:
+        """The same camera for an image resized to ``width`` x ``height``."""
+        sx, sy = width / self.width, height / self.height
+        return CameraIntrinsics(
+            self.model, width, height, self.fx * sx, self.fy * sy,
+            (self.cx + 0.5) * sx - 0.5, (self.cy + 0.5) * sy - 0.5,
+            self.k1, self.k2, self.p1, self.p2, self.k3,
+        )
+
+    def to_yaml_dict(self) -> dict[str, Any]:
+        out: dict[str, Any] = {"model": self.model, "width": self.width, "height": self.height,
+                               "fx": self.fx, "fy": self.fy, "cx": self.cx, "cy": self.cy}
+        if self.model == "OPENCV":
+            out.update(k1=self.k1, k2=self.k2, p1=self.p1, p2=self.p2, k3=self.k3)
+        return out
+
+
+@dataclass(frozen=True)
+class MarkerSpec:
+    """The printed ArUco markers on the base."""
+
+    dictionary: str = "DICT_4X4_50"
+    """OpenCV predefined dictionary name."""
+    size_mm: float = 20.0
+    """Printed side length of one marker (black square), in millimetres."""
+
+
+@dataclass(frozen=True)
+class RoiSpec:
+    """Clinical region of interest, measured from the distal end along the limb axis.
+
+    At most one of the three may be given; with none, the whole limb above the
+    base is the ROI."""
+
+    length_mm: float | None = None
+    """ROI length from the distal end."""
+    height_mm: float | None = None
+    """Height of the cut plane above the base (marker plane)."""
+    landmark_mm: tuple[float, float, float] | None = None
+    """A landmark point (mm, marker frame) the cut plane passes through (e.g. MPT, BAR)."""
+
+    def check(self, source: str) -> None:
+        given = [n for n in ("length_mm", "height_mm", "landmark_mm") if getattr(self, n) is not None]
+        if len(given) > 1:
+            raise ConfigError(f"{source}: 'roi' takes only one of {', '.join(given)}")
+        for name in ("length_mm", "height_mm"):
+            v = getattr(self, name)
+            if v is not None and v <= 0:
+                raise ConfigError(f"{source}: 'roi.{name}' must be positive, got {v}")
+
+
+@dataclass(frozen=True)
+class ScanInfo:
+    """Contents of an optional ``scan.yaml``."""
+
+    markers: MarkerSpec = field(default_factory=MarkerSpec)
+    limb: Literal["TT", "TF", "unknown"] = "unknown"
+    """Amputation level: transtibial (TT) or transfemoral (TF)."""
+    roi: RoiSpec = field(default_factory=RoiSpec)
+    preset: str | None = None
+    """Preset used when ``--preset`` is not given."""
+    config: dict[str, Any] = field(default_factory=dict)
+    """Pipeline config overrides (same keys as the presets)."""
+    subject: str = ""
+    """Free text: subject / limb model id."""
+    notes: str = ""
+    """Free text."""
+
+
+@dataclass(frozen=True)
+class ScanInput:
+    """What a scan folder contains, as found by :func:`inspect_folder`."""
+
+    folder: Path
+    kind: Literal["video", "stills"]
+    media: tuple[Path, ...]
+    camera_yaml: Path
+    camera: CameraIntrinsics
+    scan_yaml: Path | None
+    info: ScanInfo
+
+    @property
+    def video(self) -> Path:
+        return self.media[0]
+
+
+def load_camera(path: Path) -> CameraIntrinsics:
+    """Read and check ``camera.yaml``."""
+    cam = from_dict(CameraIntrinsics, load_yaml(path), str(path))
+    if cam.width <= 0 or cam.height <= 0:
+        raise ConfigError(f"{path}: 'width' and 'height' must be positive image sizes")
+    if cam.fx <= 0 or cam.fy <= 0:
+        raise ConfigError(f"{path}: 'fx' and 'fy' must be positive focal lengths in pixels")
+    if not (0 < cam.cx < cam.width and 0 < cam.cy < cam.height):
+        raise ConfigError(f"{path}: principal point ({cam.cx}, {cam.cy}) lies outside the "
+                          f"{cam.width}x{cam.height} image")
+    if cam.model == "PINHOLE" and np.any(cam.dist != 0.0):
+        raise ConfigError(f"{path}: distortion coefficients need 'model: OPENCV'")
+    return cam
+
+
+def load_scan_info(path: Path | None) -> ScanInfo:
+    if path is None:
+        return ScanInfo()
+    info = from_dict(ScanInfo, load_yaml(path), str(path))
+    info.roi.check(str(path))
+    if info.markers.size_mm <= 0:
+        raise ConfigError(f"{path}: 'markers.size_mm' must be positive")
+    return info
+
+
+def _media_files(folder: Path) -> tuple[list[Path], list[Path]]:
+    videos: list[Path] = []
+    stills: list[Path] = []
+    candidates = list(folder.iterdir())
+    photos = folder / "photos"
+    if photos.is_dir():
+        candidates += list(photos.iterdir())
+    for p in sorted(candidates):
+        if not p.is_file() or p.name.startswith("."):
+            continue
+        suffix = p.suffix.lower()
+        if suffix in VIDEO_SUFFIXES:
+            videos.append(p)
+        elif suffix in STILL_SUFFIXES:
+            stills.append(p)
+    return videos, stills
+
+
+def inspect_folder(folder: Path, allow_mixed: bool = False) -> ScanInput:
+    """Check a scan folder against the input contract and describe it."""
+    folder = Path(folder)
+    if not folder.exists():
+        raise InputError(f"scan folder {folder} does not exist",
+                         "give the folder that holds the video or photos and camera.yaml")
+    if not folder.is_dir():
+        raise InputError(f"{folder} is not a folder",
+                         "give the folder that holds the video or photos, not a file")
+    videos, stills = _media_files(folder)
+    if not videos and not stills:
+        raise InputError(
+            f"{folder} holds no video ({'/'.join(s[1:] for s in VIDEO_SUFFIXES)}) and no photos "
+            f"({'/'.join(s[1:] for s in STILL_SUFFIXES)})",
+            "put one video or a set of photos of the limb in the folder")
+    if videos and stills and not allow_mixed:
+        raise InputError(
+            f"{folder} holds both a video ({videos[0].name}) and photos ({stills[0].name}, ...)",
+            "keep either one video or a set of photos per scan folder "
+            "(or set frames.allow_mixed: true)")
+    if len(videos) > 1 and not allow_mixed:
+        raise InputError(f"{folder} holds {len(videos)} videos "
+                         f"({', '.join(v.name for v in videos[:3])})",
+                         "keep one video per scan folder (or set frames.allow_mixed: true)")
+    camera_yaml = folder / "camera.yaml"
+    if not camera_yaml.is_file():
+        raise InputError(f"{camera_yaml} is missing",
+                         "write the intrinsics (model, width, height, fx, fy, cx, cy) to "
+                         "camera.yaml, e.g. with 'limbscan calibrate'")
+    camera = load_camera(camera_yaml)
+    scan_yaml = folder / "scan.yaml"
+    info = load_scan_info(scan_yaml if scan_yaml.is_file() else None)
+    kind: Literal["video", "stills"] = "video" if videos else "stills"
+    media = tuple(videos + stills) if allow_mixed else tuple(videos or stills)
+    return ScanInput(folder=folder, kind=kind, media=media, camera_yaml=camera_yaml,
+                     camera=camera, scan_yaml=scan_yaml if scan_yaml.is_file() else None,
+                     info=info)

@@ -1,0 +1,1 @@
+"""Pipeline stages, one module each; the ordered list is limbscan.runner.STAGES."""

@@ -1,0 +1,14 @@
+"""Stage `dense`."""
+
+from __future__ import annotations
+
+from typing import Any
+
+from limbscan.config import PipelineConfig
+from limbscan.errors import NotImplementedStageError
+from limbscan.inputs import ScanInput
+from limbscan.scanfolder import ScanFolder
+
+
+def reconstruct_dense(scan: ScanFolder, config: PipelineConfig, scan_input: ScanInput) -> dict[str, Any]:
+    raise NotImplementedStageError("dense")

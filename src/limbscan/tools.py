@@ -1,0 +1,85 @@
+"""External programs: found before any work starts, run with argument lists.
+
+Every run's output goes to a log file; a non-zero exit raises
+:class:`~limbscan.errors.ToolError` with the tool, exit code, log path and the
+log's last lines.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import shutil
+import subprocess
+from collections.abc import Sequence
+from pathlib import Path
+
+from limbscan.errors import MissingToolError, ToolError
+
+log = logging.getLogger(__name__)
+
+INSTALL_HINTS: dict[str, str] = {
+    "ffmpeg": "install it with 'apt-get install -y ffmpeg' (or pip install imageio-ffmpeg)",
+    "ffprobe": "install it with 'apt-get install -y ffmpeg'",
+    "DensifyPointCloud": "install OpenMVS 2.3 and put its bin folder on PATH or in OPENMVS_BIN "
+                         "(see docker/Dockerfile.openmvs), or set dense.backend: builtin",
+    "InterfaceCOLMAP": "install OpenMVS 2.3 and put its bin folder on PATH or in OPENMVS_BIN",
+    "ReconstructMesh": "install OpenMVS 2.3 and put its bin folder on PATH or in OPENMVS_BIN",
+    "chromium": "install it with 'apt-get install -y chromium'",
+}
+
+
+def find_tool(name: str, extra_dirs: Sequence[str | Path] = (), required: bool = True
+              ) -> Path | None:
+    """Locate ``name`` in ``extra_dirs`` then on PATH; raise with an install hint if absent."""
+    for d in extra_dirs:
+        candidate = Path(d) / name
+        if candidate.is_file() and os.access(candidate, os.X_OK):
+            return candidate
+    found = shutil.which(name)
+    if found:
+        return Path(found)
+    if name == "ffmpeg":
+        try:
+            import imageio_ffmpeg
+
+            return Path(imageio_ffmpeg.get_ffmpeg_exe())
+        except (ImportError, RuntimeError):
+            pass
+    if required:
+        raise MissingToolError(f"'{name}' was not found on PATH",
+                               INSTALL_HINTS.get(name, f"install {name} and put it on PATH"))
+    return None
+
+
+def tail(path: Path, n: int = 20) -> list[str]:
+    try:
+        return path.read_text(errors="replace").splitlines()[-n:]
+    except OSError:
+        return []
+
+
+def run_tool(args: Sequence[str | Path], log_path: Path, cwd: Path | None = None,
+             env: dict[str, str] | None = None, timeout: float | None = None) -> None:
+    """Run an external program (argument list, never a shell string), logging to ``log_path``."""
+    argv = [str(a) for a in args]
+    tool = Path(argv[0]).name
+    log_path.parent.mkdir(parents=True, exist_ok=True)
+    full_env = dict(os.environ)
+    if env:
+        full_env.update(env)
+    log.debug("running %s (log %s)", " ".join(argv), log_path)
+    with open(log_path, "ab") as out:
+        out.write(("$ " + " ".join(argv) + "\n").encode())
+        out.flush()
+        try:
+            proc = subprocess.run(argv, stdout=out, stderr=subprocess.STDOUT, cwd=cwd,
+                                  env=full_env, timeout=timeout, check=False)
+        except FileNotFoundError as exc:
+            raise MissingToolError(f"'{argv[0]}' could not be started",
+                                   INSTALL_HINTS.get(tool, f"install {tool}")) from exc
+        except subprocess.TimeoutExpired as exc:
+            raise ToolError(tool, -1, log_path, tail(log_path),
+                            f"it ran longer than {timeout} s") from exc
+    if proc.returncode != 0:
+        raise ToolError(tool, proc.returncode, log_path, tail(log_path))
