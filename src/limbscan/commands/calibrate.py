@@ -8,7 +8,9 @@ from limbscan.errors import LimbscanError
 
 
 def add_parser(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -> None:
-    p = sub.add_parser("calibrate", parents=[common], help="calibrate a camera from ChArUco/checkerboard views", description="calibrate a camera from ChArUco/checkerboard views")
+    p = sub.add_parser("calibrate", parents=[common],
+                       help="calibrate a camera from ChArUco/checkerboard views",
+                       description="calibrate a camera from ChArUco/checkerboard views")
     p.set_defaults(func=main)
 
 

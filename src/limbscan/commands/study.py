@@ -8,7 +8,8 @@ from limbscan.errors import LimbscanError
 
 
 def add_parser(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -> None:
-    p = sub.add_parser("study", parents=[common], help="accuracy, repeatability and ANOVA over a study table", description="accuracy, repeatability and ANOVA over a study table")
+    p = sub.add_parser("study", parents=[common], help="accuracy, repeatability and ANOVA over a study table",
+                       description="accuracy, repeatability and ANOVA over a study table")
     p.set_defaults(func=main)
 
 

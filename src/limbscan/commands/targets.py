@@ -8,7 +8,8 @@ from limbscan.errors import LimbscanError
 
 
 def add_parser(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -> None:
-    p = sub.add_parser("targets", parents=[common], help="print-ready marker sheet and calibration board", description="print-ready marker sheet and calibration board")
+    p = sub.add_parser("targets", parents=[common], help="print-ready marker sheet and calibration board",
+                       description="print-ready marker sheet and calibration board")
     p.set_defaults(func=main)
 
 
