@@ -2,10 +2,11 @@
 
 Layout (``<work>/``)::
 
-    01_frames/   images/frame_XXXXXX.png, report.json, sharpness.png
+    01_frames/   images/frame_XXXXXX.png, camera.json, report.json, sharpness.png
     02_masks/    masks/frame_XXXXXX.png, report.json, contact_sheet.jpg
     03_markers/  map.json, cameras.json, report.json, map.png
-    04_sfm/      database.db, sparse/ (COLMAP model, marker frame), report.json
+    04_sfm/      database.db, sparse/ (COLMAP model, marker frame, mm), images/, masks/,
+                 report.json
     05_dense/    points.ply, mesh.ply, report.json, previews/
     06_mesh/     limb.ply, report.json
     07_measure/  measurements.json, measurements.csv, report.json, slices.png
@@ -145,6 +146,11 @@ class ScanFolder:
         return sorted(self.frames_dir.glob("frame_*.png"))
 
     @property
+    def frames_camera(self) -> Path:
+        """Intrinsics of the frames as written (camera.yaml scaled to their size), JSON."""
+        return self.stage_dir("frames") / "camera.json"
+
+    @property
     def frames_report(self) -> Path:
         return self.stage_dir("frames") / "report.json"
 
@@ -195,6 +201,16 @@ class ScanFolder:
     def sfm_model_dir(self) -> Path:
         """The aligned COLMAP model (marker frame, mm)."""
         return self.stage_dir("sfm") / "sparse"
+
+    @property
+    def sfm_images_dir(self) -> Path:
+        """Undistorted images the COLMAP model refers to (PINHOLE camera)."""
+        return self.stage_dir("sfm") / "images"
+
+    @property
+    def sfm_masks_dir(self) -> Path:
+        """Masks matching ``sfm_images_dir`` (same names, 255 = object)."""
+        return self.stage_dir("sfm") / "masks"
 
     @property
     def sfm_report(self) -> Path:
