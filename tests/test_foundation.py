@@ -93,9 +93,9 @@ def test_unknown_key_names_key_and_file(tmp_path: Path) -> None:
 
 
 def test_wrong_type_is_an_error() -> None:
-    with pytest.raises(ConfigError, match="dense.voxel_mm"):
+    with pytest.raises(ConfigError, match=r"dense\.voxel_mm"):
         from_dict(PipelineConfig, {"dense": {"voxel_mm": "fine"}}, "x.yaml")
-    with pytest.raises(ConfigError, match="masks.backend"):
+    with pytest.raises(ConfigError, match=r"masks\.backend"):
         from_dict(PipelineConfig, {"masks": {"backend": "magic"}}, "x.yaml")
     cfg = overlay(PipelineConfig(), {"dense": {"voxel_mm": 2}}, "x.yaml")
     assert cfg.dense.voxel_mm == 2.0 and isinstance(cfg.dense.voxel_mm, float)
