@@ -115,7 +115,13 @@ class ScanInfo:
     config: dict[str, Any] = field(default_factory=dict)
     """Pipeline config overrides (same keys as the presets)."""
     subject: str = ""
-    """Free text: subject / limb model id."""
+    """Free text: subject or limb id."""
+    limb_model: str = ""
+    """Limb model / shape class for studies (e.g. "TT conical"); ``limbscan study`` groups by it."""
+    modality: str = ""
+    """Acquisition modality for studies (e.g. "phone video", "phone photo", "full-frame")."""
+    repeat: int = 0
+    """Repeat number of this acquisition within a study."""
     notes: str = ""
     """Free text."""
 
