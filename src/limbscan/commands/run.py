@@ -75,9 +75,23 @@ def main(args: argparse.Namespace) -> int:
     try:
         log.info("scan %s (%s, %d file(s)), preset %s, work folder %s", scan.input_dir,
                  scan_input.kind, len(scan_input.media), preset, scan.work_dir)
-        outcomes = run_pipeline(scan, config, scan_input, from_stage=args.from_stage,
-                                to_stage=args.to_stage, only=args.only, force=args.force)
+        try:
+            outcomes = run_pipeline(scan, config, scan_input, from_stage=args.from_stage,
+                                    to_stage=args.to_stage, only=args.only, force=args.force)
+        finally:
+            _report(scan, scan_input, preset)
         print_summary(outcomes)
+        log.info("report: %s", scan.report_html)
     finally:
         remove_file_log()
     return 0
+
+
+def _report(scan: ScanFolder, scan_input: ScanInput, preset: str) -> None:
+    """Write the HTML report of whatever has been produced (also after a failure)."""
+    from limbscan.report import write_report
+
+    try:
+        write_report(scan, scan_input, preset)
+    except Exception as exc:  # the report must never hide the run's own outcome
+        log.warning("could not write the report: %s", exc)
