@@ -15,7 +15,7 @@ import io
 import json
 import logging
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 
@@ -105,7 +105,7 @@ def _mesh_renders(mesh_path: Path) -> str:
     import trimesh
     from mpl_toolkits.mplot3d.art3d import Poly3DCollection
 
-    mesh = trimesh.load(mesh_path, force="mesh")
+    mesh = cast(trimesh.Trimesh, trimesh.load(mesh_path, force="mesh"))
     if len(mesh.faces) > 20000:
         idx = np.random.default_rng(0).choice(len(mesh.faces), 20000, replace=False)
         faces = mesh.faces[idx]
