@@ -9,6 +9,7 @@ from limbscan.commands import (
     batch,
     calibrate,
     compare,
+    demo,
     measure,
     repeatability,
     run,
@@ -18,5 +19,5 @@ from limbscan.commands import (
 )
 
 COMMANDS: tuple[ModuleType, ...] = (
-    run, synth, measure, compare, repeatability, study, calibrate, targets, batch,
+    run, demo, synth, measure, compare, repeatability, study, calibrate, targets, batch,
 )
