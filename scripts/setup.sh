@@ -9,6 +9,8 @@ SUDO=""
 if [ "$(id -u)" != "0" ] && command -v sudo >/dev/null; then SUDO="sudo"; fi
 need=()
 command -v ffmpeg >/dev/null || need+=(ffmpeg)
+# Headless Chromium: the test suite opens the HTML report in a real browser.
+command -v chromium >/dev/null || need+=(chromium)
 # Headless OpenGL (Mesa llvmpipe through EGL) for the synthetic-scan renderer.
 for pkg in libegl1 libgl1 libegl-mesa0 libgl1-mesa-dri; do
   dpkg -s "$pkg" >/dev/null 2>&1 || need+=("$pkg")
