@@ -1,0 +1,33 @@
+"""Shared fixtures: synthetic scans rendered once per test session (or reused from a cache).
+
+``synth_scan(phantom, preset="ci", seed=0)`` returns the folder of a scan rendered by the real
+``limbscan synth``. Set ``LIMBSCAN_TEST_CACHE`` to a folder to keep rendered scans between
+sessions (CI renders them afresh).
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Callable
+from pathlib import Path
+
+import pytest
+
+
+@pytest.fixture(scope="session")
+def synth_scan(tmp_path_factory: pytest.TempPathFactory) -> Callable[..., Path]:
+    cache_env = os.environ.get("LIMBSCAN_TEST_CACHE")
+    cache = Path(cache_env) if cache_env else tmp_path_factory.mktemp("synth-cache")
+
+    def make(phantom: str = "tt-conical", preset: str = "ci", seed: int = 0) -> Path:
+        from limbscan.cli import main
+
+        name = phantom.replace(":", "_").replace("/", "_")
+        out = cache / f"{name}-{preset}-{seed}"
+        if not (out / "ground_truth" / "limb.ply").is_file():
+            code = main(["synth", "--phantom", phantom, "--preset", preset, "--seed", str(seed),
+                         "--out", str(out)])
+            assert code == 0, f"limbscan synth {phantom} {preset} failed with {code}"
+        return out
+
+    return make
