@@ -1,14 +1,280 @@
-"""Stage `sfm`."""
+"""Stage D `sfm`: pycolmap structure-from-motion, metrically aligned to the marker frame.
+
+Reads the frames (01_frames), their masks (02_masks) and the marker-map camera
+poses (03_markers); writes to 04_sfm/ the undistorted PINHOLE images and masks
+COLMAP used, the database, the aligned model (``sparse/`` binary, ``sparse_txt/``,
+``points.ply``; marker frame, mm), ``cameras.png`` and ``report.json``.
+
+Mapping strategies, tried in turn until one registers enough frames and aligns
+within ``sfm.max_alignment_residual_mm``: COLMAP's incremental mapper; the same
+from the best initial pair (most verified inliers at a good viewing angle); the
+marker-map poses as starting poses (triangulation, then bundle adjustment of
+poses and points).
+"""
 
 from __future__ import annotations
 
+import logging
+import tempfile
+import time
+from pathlib import Path
 from typing import Any
 
-from limbscan.config import PipelineConfig
-from limbscan.errors import NotImplementedStageError
-from limbscan.inputs import ScanInput
+import cv2
+import pycolmap
+
+from limbscan import colmap_sfm as cs
+from limbscan.config import PipelineConfig, SfmConfig, to_dict
+from limbscan.errors import ConfigError, InputError, StageError
+from limbscan.fileio import write_json
+from limbscan.inputs import CameraIntrinsics, ScanInput
 from limbscan.scanfolder import ScanFolder
 
+log = logging.getLogger(__name__)
 
-def reconstruct_sparse(scan: ScanFolder, config: PipelineConfig, scan_input: ScanInput) -> dict[str, Any]:
-    raise NotImplementedStageError("sfm")
+STAGE = "sfm"
+
+
+def _frame_camera(scan: ScanFolder, scan_input: ScanInput, first_frame: Path) -> CameraIntrinsics:
+    img = cv2.imread(str(first_frame), cv2.IMREAD_UNCHANGED)
+    if img is None:
+        raise InputError(f"cannot read frame {first_frame}", "re-run the frames stage (--from frames)")
+    h, w = img.shape[:2]
+    if scan.frames_camera.is_file():
+        cam = cs.load_intrinsics(scan.frames_camera)
+        source = str(scan.frames_camera)
+    else:
+        cam = scan_input.camera.scaled(w, h)
+        source = str(scan_input.camera_yaml)
+    if (cam.width, cam.height) != (w, h):
+        raise StageError(STAGE, f"intrinsics in {source} are for {cam.width}x{cam.height} but the "
+                         f"frames are {w}x{h}", "re-run the frames stage (--from frames)")
+    return cam
+
+
+def _check_init_pair(cfg: SfmConfig, names: list[str]) -> None:
+    if not cfg.init_pair:
+        return
+    if len(cfg.init_pair) != 2:
+        raise ConfigError(f"'sfm.init_pair' needs two frame names, got {list(cfg.init_pair)}")
+    missing = [n for n in cfg.init_pair if n not in names]
+    if missing:
+        raise ConfigError(f"'sfm.init_pair': no frame named {', '.join(missing)}",
+                          "use two file names from 01_frames/images/")
+
+
+def _init_pair_ids(cfg: SfmConfig, ids: dict[str, int]) -> tuple[int, int] | None:
+    if not cfg.init_pair or any(n not in ids for n in cfg.init_pair):
+        return None
+    return ids[cfg.init_pair[0]], ids[cfg.init_pair[1]]
+
+
+def reconstruct_sparse(scan: ScanFolder, config: PipelineConfig, scan_input: ScanInput
+                       ) -> dict[str, Any]:
+    cfg = config.sfm
+    threads = config.runtime.threads
+    timings: dict[str, float] = {}
+    t0 = time.perf_counter()
+
+    frames = scan.frame_paths()
+    if len(frames) < 3:
+        raise StageError(STAGE, f"only {len(frames)} frames in {scan.frames_dir}",
+                         "re-run the frames stage (--from frames) with more frames")
+    masks = [scan.mask_path(f) for f in frames]
+    missing = [m for m in masks if not m.is_file()]
+    if missing:
+        raise StageError(STAGE, f"{len(missing)} frames have no mask (e.g. {missing[0]})",
+                         "re-run the masks stage (--from masks)")
+    if not scan.marker_cameras.is_file():
+        raise StageError(STAGE, f"no marker-map cameras ({scan.marker_cameras})",
+                         "re-run the markers stage (--from markers)")
+    poses = cs.load_marker_poses(scan.marker_cameras)
+    names = [f.name for f in frames]
+    posed = [n for n in names if n in poses]
+    if len(posed) < 3:
+        raise StageError(STAGE, f"only {len(posed)} frames have a marker-map pose in "
+                         f"{scan.marker_cameras}; at least 3 are needed for the metric alignment",
+                         "film the marker base in more frames (markers visible, in focus)")
+    camera = _frame_camera(scan, scan_input, frames[0])
+    _check_init_pair(cfg, names)
+
+    out = scan.stage_dir(STAGE)
+    colmap_log = scan.tool_log(STAGE, "colmap")
+    database = scan.sfm_database
+    if database.exists():
+        database.unlink()
+    with cs.colmap_log(colmap_log):
+        pinhole = cs.prepare_images(frames, masks, camera, scan.sfm_images_dir, scan.sfm_masks_dir)
+        timings["prepare_s"] = time.perf_counter() - t0
+
+        t = time.perf_counter()
+        with tempfile.TemporaryDirectory(dir=out, prefix=".masks_colmap") as tmp:
+            view = cs.colmap_mask_view(scan.sfm_masks_dir, names, Path(tmp))
+            cs.extract_features(database, scan.sfm_images_dir, names, view, pinhole,
+                                cfg.max_image_size, cfg.max_num_features, threads)
+        timings["extract_s"] = time.perf_counter() - t
+
+        t = time.perf_counter()
+        n_pairs = cs.match_features(database, cfg.matcher, names, poses, cfg.pose_neighbours,
+                                    threads, scan.sfm_pairs, cfg.max_pair_angle_deg)
+        timings["match_s"] = time.perf_counter() - t
+        ids = cs.database_images(database)
+
+        rec, alignment, attempts = _map_and_align(scan, cfg, threads, database, poses, ids,
+                                                  len(names), timings)
+
+    registered = rec.num_reg_images()
+    t = time.perf_counter()
+    cs.write_model(rec, scan.sfm_model_dir, scan.sfm_model_txt_dir, scan.sfm_points)
+    cs.plot_model(rec, scan.sfm_plot)
+    timings["write_s"] = time.perf_counter() - t
+    timings["total_s"] = time.perf_counter() - t0
+
+    reg_names = {img.name for img in rec.images.values() if img.has_pose}
+    report: dict[str, Any] = {
+        "frames": len(names),
+        "registered": registered,
+        "registered_fraction": round(registered / len(names), 4),
+        "unregistered": sorted(set(names) - reg_names),
+        "frames_with_marker_pose": len(posed),
+        "strategy": attempts[-1]["strategy"],
+        "attempts": attempts,
+        "matcher": cfg.matcher,
+        "pairs": n_pairs,
+        "verified_pairs": _num_verified_pairs(database),
+        **cs.model_stats(rec),
+        "alignment": alignment.summary(),
+        "camera": {"model": "PINHOLE", "width": pinhole.width, "height": pinhole.height,
+                   "opencv": {"fx": pinhole.fx, "fy": pinhole.fy, "cx": pinhole.cx,
+                              "cy": pinhole.cy},
+                   "colmap_params": cs.colmap_params(pinhole),
+                   "undistorted": camera.has_distortion},
+        "timings_s": {k: round(v, 3) for k, v in timings.items()},
+        "config": to_dict(cfg),
+        "colmap_log": str(colmap_log),
+        "pycolmap": pycolmap.__version__,
+    }
+    write_json(scan.sfm_report, report)
+    log.info("sfm: registered %d/%d frames with %s (%s), %d points, reprojection %.2f px, "
+             "alignment residual median %.3f mm max %.3f mm, scale %.5f",
+             registered, len(names), report["strategy"], cfg.matcher, rec.num_points3D(),
+             report["mean_reprojection_error_px"], alignment.median_mm, alignment.max_mm,
+             alignment.scale)
+    return {k: report[k] for k in ("frames", "registered", "registered_fraction", "strategy",
+                                   "matcher", "points", "mean_reprojection_error_px")} | {
+        "alignment_residual_median_mm": report["alignment"]["residual_median_mm"],
+        "alignment_residual_max_mm": report["alignment"]["residual_max_mm"],
+        "scale": alignment.scale,
+    }
+
+
+def _num_verified_pairs(database: Path) -> int:
+    db = pycolmap.Database.open(database)
+    try:
+        return int(db.num_verified_image_pairs())
+    finally:
+        db.close()
+
+
+def _map_and_align(
+    scan: ScanFolder,
+    cfg: SfmConfig,
+    threads: int,
+    database: Path,
+    poses: dict[str, cs.MarkerPose],
+    ids: dict[str, int],
+    n_frames: int,
+    timings: dict[str, float],
+) -> tuple[pycolmap.Reconstruction, cs.Alignment, list[dict[str, Any]]]:
+    """Run the mapping strategies in turn; return the first good aligned model."""
+    out = scan.stage_dir(STAGE)
+    attempts: list[dict[str, Any]] = []
+    tried: list[tuple[pycolmap.Reconstruction, cs.Alignment, dict[str, Any]]] = []
+    forced = _init_pair_ids(cfg, ids)
+    names_by_id = {v: k for k, v in ids.items()}
+
+    def attempt(strategy: str, build: Any) -> bool:
+        t = time.perf_counter()
+        with tempfile.TemporaryDirectory(dir=out, prefix=".mapping") as tmp:
+            try:
+                rec = build(Path(tmp))
+            except RuntimeError as exc:  # pycolmap raises RuntimeError on internal failures
+                log.warning("sfm: %s failed: %s", strategy, exc)
+                rec = None
+        entry: dict[str, Any] = {"strategy": strategy}
+        ok = False
+        if rec is not None:
+            reg = rec.num_reg_images()
+            alignment = cs.align_to_markers(rec, poses, cfg.max_alignment_residual_mm)
+            entry.update(registered=reg, registered_fraction=round(reg / n_frames, 4),
+                         residual_median_mm=(round(alignment.median_mm, 4)
+                                             if alignment.residuals_mm else None))
+            ok = (reg / n_frames >= cfg.min_registered_fraction
+                  and alignment.median_mm <= cfg.max_alignment_residual_mm)
+            tried.append((rec, alignment, entry))
+        else:
+            entry.update(registered=0, registered_fraction=0.0, residual_median_mm=None)
+        entry["seconds"] = round(time.perf_counter() - t, 3)
+        entry["ok"] = ok
+        attempts.append(entry)
+        timings[f"map_{strategy}_s"] = entry["seconds"]
+        log.info("sfm: %s registered %d/%d frames%s", strategy, entry["registered"], n_frames,
+                 "" if entry["residual_median_mm"] is None
+                 else f", alignment residual median {entry['residual_median_mm']:.3f} mm")
+        return ok
+
+    first = "incremental" if forced is None else "incremental-forced-pair"
+    if forced is not None:
+        log.info("sfm: first attempt starts from %s", " + ".join(cfg.init_pair))
+    if attempt(first, lambda d: cs.map_incremental(database, scan.sfm_images_dir, d, threads,
+                                                    cfg.seed, forced)):
+        return _pick(tried[-1], attempts)
+    pair = cs.best_initial_pair(database, poses, exclude=[forced] if forced else [])
+    if pair is not None:
+        log.info("sfm: retrying from the best initial pair %s + %s",
+                 names_by_id.get(pair[0]), names_by_id.get(pair[1]))
+        if attempt("incremental-best-pair",
+                   lambda d: cs.map_incremental(database, scan.sfm_images_dir, d, threads,
+                                                cfg.seed, pair)):
+            return _pick(tried[-1], attempts)
+    log.info("sfm: retrying from the marker-map poses")
+    if attempt("marker-poses", lambda d: cs.map_from_poses(database, scan.sfm_images_dir, d,
+                                                           poses, threads, cfg.seed)):
+        return _pick(tried[-1], attempts)
+    raise _failure(cfg, tried, attempts, n_frames)
+
+
+def _pick(chosen: tuple[pycolmap.Reconstruction, cs.Alignment, dict[str, Any]],
+          attempts: list[dict[str, Any]]) -> tuple[pycolmap.Reconstruction, cs.Alignment,
+                                                   list[dict[str, Any]]]:
+    rec, alignment, _ = chosen
+    return rec, alignment, attempts
+
+
+def _failure(cfg: SfmConfig, tried: list[tuple[pycolmap.Reconstruction, cs.Alignment,
+                                                dict[str, Any]]],
+             attempts: list[dict[str, Any]], n_frames: int) -> StageError:
+    strategies = ", ".join(a["strategy"] for a in attempts)
+    enough = [t for t in tried if t[2]["registered_fraction"] >= cfg.min_registered_fraction]
+    if enough:
+        _, alignment, entry = min(enough, key=lambda t: t[1].median_mm)
+        if not alignment.residuals_mm:
+            return StageError(STAGE, "the model could not be aligned to the marker frame "
+                              f"(fewer than 3 registered frames have a marker pose; tried "
+                              f"{strategies})", "check 03_markers/cameras.json")
+        return StageError(
+            STAGE,
+            f"alignment to the marker frame failed: median camera-centre residual "
+            f"{alignment.median_mm:.2f} mm (max {alignment.max_mm:.2f} mm) exceeds "
+            f"sfm.max_alignment_residual_mm = {cfg.max_alignment_residual_mm:g} mm "
+            f"({entry['strategy']}, tried {strategies})",
+            "the marker-map poses (03_markers/cameras.json) disagree with the images: check the "
+            "marker map (03_markers/map.png) and that all frames come from one scan")
+    best = max((a["registered"] for a in attempts), default=0)
+    return StageError(
+        STAGE,
+        f"registered only {best}/{n_frames} frames ({best / n_frames:.0%}), below "
+        f"sfm.min_registered_fraction = {cfg.min_registered_fraction:.0%} (tried {strategies})",
+        "check that the masks cover the limb and base (02_masks/contact_sheet.jpg), film with "
+        "more overlap between frames, or set sfm.matcher: exhaustive")
+

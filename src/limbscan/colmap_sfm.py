@@ -1,0 +1,643 @@
+"""Structure-from-motion with pycolmap, aligned to the marker frame.
+
+The building blocks of stage D (``limbscan.stages.sfm``), each a short function
+over pycolmap's options objects:
+
+* :func:`prepare_images` – the PINHOLE images (and masks) COLMAP sees: links to the
+  frames, or cv2-undistorted copies when ``camera.yaml`` has distortion;
+* :func:`extract_features` – SIFT with the foreground masks, one shared camera whose
+  intrinsics stay fixed;
+* :func:`match_features` – exhaustive, pose-based pairs (from the marker-map
+  cameras: nearby centres looking the same way) or sequential (no loop detection,
+  which would download a vocabulary tree);
+* :func:`map_incremental`, :func:`best_initial_pair`, :func:`map_from_poses` – the
+  mapping strategies tried in turn;
+* :func:`align_to_markers` – a RANSAC Sim3 from the SfM frame to the marker frame
+  over the camera centres, applied with ``Reconstruction.transform``.
+
+Pixel conventions: limbscan's intrinsics are OpenCV's (pixel centres at integer
+coordinates); COLMAP puts the image corner at (0, 0), so its principal point is
+the OpenCV one plus 0.5 px. The written model is a normal COLMAP model.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+import os
+import shutil
+import tempfile
+from collections.abc import Iterator, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+import pycolmap
+
+from limbscan.fileio import read_json, write_text
+from limbscan.inputs import CameraIntrinsics
+from limbscan.logs import progress
+
+log = logging.getLogger(__name__)
+
+MIN_IMAGE_POINTS = 15
+"""An image with fewer triangulated observations than this does not count as registered."""
+
+
+@dataclass(frozen=True)
+class MarkerPose:
+    """A camera pose from the marker map: x_cam = R X_world + t (mm, marker frame)."""
+
+    R: np.ndarray
+    t: np.ndarray
+
+    @property
+    def centre(self) -> np.ndarray:
+        return np.asarray(-self.R.T @ self.t)
+
+    @property
+    def axis(self) -> np.ndarray:
+        """Viewing direction (the camera's +z) in the world frame."""
+        return np.asarray(self.R[2])
+
+
+def load_marker_poses(path: Path) -> dict[str, MarkerPose]:
+    """Read ``03_markers/cameras.json`` into name -> pose (frames without markers are absent)."""
+    data = read_json(path)
+    frames = data.get("frames", {}) if isinstance(data, dict) else {}
+    out = {}
+    for name, entry in frames.items():
+        R = np.asarray(entry["R"], dtype=np.float64).reshape(3, 3)
+        t = np.asarray(entry["t"], dtype=np.float64).reshape(3)
+        out[name] = MarkerPose(R, t)
+    return out
+
+
+def load_intrinsics(path: Path) -> CameraIntrinsics:
+    """Read the frames' intrinsics (``01_frames/camera.json``, camera.yaml keys)."""
+    data = read_json(path)
+    if isinstance(data, dict) and "camera" in data and isinstance(data["camera"], dict):
+        data = data["camera"]
+    keys = {f for f in CameraIntrinsics.__dataclass_fields__}
+    values = {k: v for k, v in data.items() if k in keys}
+    return CameraIntrinsics(**values)
+
+
+def colmap_params(cam: CameraIntrinsics) -> list[float]:
+    """PINHOLE parameters in COLMAP's pixel convention (corner at 0, 0)."""
+    return [cam.fx, cam.fy, cam.cx + 0.5, cam.cy + 0.5]
+
+
+# --------------------------------------------------------------------------- logging
+
+
+@contextlib.contextmanager
+def colmap_log(path: Path) -> Iterator[None]:
+    """Send COLMAP's (glog) messages to ``path`` instead of the console.
+
+    glog appends a time stamp to the file name it is given; the files it wrote are
+    gathered into ``path`` at the end."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    before = set(path.parent.glob(path.name + "*"))
+    old_also = pycolmap.logging.alsologtostderr
+    old_threshold = pycolmap.logging.stderrthreshold
+    try:
+        pycolmap.logging.alsologtostderr = False
+        pycolmap.logging.stderrthreshold = pycolmap.logging.ERROR
+        pycolmap.logging.set_log_destination(pycolmap.logging.INFO, str(path))
+        yield
+    finally:
+        pycolmap.logging.set_log_destination(pycolmap.logging.INFO, "")
+        pycolmap.logging.alsologtostderr = old_also
+        pycolmap.logging.stderrthreshold = old_threshold
+        written = sorted(set(path.parent.glob(path.name + "?*")) - before)
+        if written:
+            with open(path, "a", encoding="utf-8") as dst:
+                for part in written:
+                    with contextlib.suppress(OSError):
+                        dst.write(part.read_text(encoding="utf-8", errors="replace"))
+                        part.unlink()
+
+
+# --------------------------------------------------------------------------- images
+
+
+def _link_or_copy(src: Path, dst: Path) -> None:
+    if dst.exists():
+        dst.unlink()
+    try:
+        os.link(src, dst)
+    except OSError:
+        shutil.copy2(src, dst)
+
+
+def prepare_images(
+    frames: Sequence[Path],
+    masks: Sequence[Path],
+    camera: CameraIntrinsics,
+    images_dir: Path,
+    masks_dir: Path,
+) -> CameraIntrinsics:
+    """Write the PINHOLE images and masks COLMAP uses; return their intrinsics.
+
+    Frames without distortion are hard-linked (copied across file systems); with
+    distortion they are undistorted onto the same K (bilinear for images,
+    nearest-neighbour for masks, so masks stay binary)."""
+    images_dir.mkdir(parents=True, exist_ok=True)
+    masks_dir.mkdir(parents=True, exist_ok=True)
+    pinhole = CameraIntrinsics("PINHOLE", camera.width, camera.height,
+                               camera.fx, camera.fy, camera.cx, camera.cy)
+    maps = None
+    if camera.has_distortion:
+        maps = cv2.initUndistortRectifyMap(camera.K, camera.dist, None, camera.K,
+                                           (camera.width, camera.height), cv2.CV_32FC1)
+    for frame, mask in progress(list(zip(frames, masks, strict=True)), "sfm: preparing images"):
+        if maps is None:
+            _link_or_copy(frame, images_dir / frame.name)
+            _link_or_copy(mask, masks_dir / frame.name)
+            continue
+        img = cv2.imread(str(frame), cv2.IMREAD_UNCHANGED)
+        msk = cv2.imread(str(mask), cv2.IMREAD_GRAYSCALE)
+        if img is None or msk is None:
+            raise OSError(f"cannot read {frame if img is None else mask}")
+        und = cv2.remap(img, maps[0], maps[1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
+        # pixels that come from outside the frame are ignored as well
+        valid = cv2.remap(np.full(msk.shape, 255, np.uint8), maps[0], maps[1], cv2.INTER_NEAREST,
+                          borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+        mund = cv2.remap(msk, maps[0], maps[1], cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT,
+                         borderValue=0)
+        mund = np.where((mund > 127) & (valid > 0), 255, 0).astype(np.uint8)
+        cv2.imwrite(str(images_dir / frame.name), und)
+        cv2.imwrite(str(masks_dir / frame.name), mund)
+    return pinhole
+
+
+def colmap_mask_view(masks_dir: Path, names: Sequence[str], dst: Path) -> Path:
+    """COLMAP looks a mask up as ``<image name>.png``: a folder of links named so."""
+    dst.mkdir(parents=True, exist_ok=True)
+    for name in names:
+        link = dst / f"{name}.png"
+        if link.exists() or link.is_symlink():
+            link.unlink()
+        link.symlink_to((masks_dir / name).resolve())
+    return dst
+
+
+# --------------------------------------------------------------------------- features
+
+
+def extract_features(
+    database: Path,
+    images_dir: Path,
+    names: Sequence[str],
+    mask_view: Path | None,
+    camera: CameraIntrinsics,
+    max_image_size: int,
+    max_num_features: int,
+    threads: int,
+) -> None:
+    """SIFT on ``names`` into a new database, one shared PINHOLE camera."""
+    reader = pycolmap.ImageReaderOptions()
+    reader.camera_model = "PINHOLE"
+    reader.camera_params = ",".join(f"{p:.10g}" for p in colmap_params(camera))
+    if mask_view is not None:
+        reader.mask_path = str(mask_view)
+    extraction = pycolmap.FeatureExtractionOptions()
+    extraction.max_image_size = max_image_size
+    extraction.num_threads = threads
+    extraction.use_gpu = False
+    extraction.sift.max_num_features = max_num_features
+    pycolmap.extract_features(database, images_dir, image_names=list(names),
+                              camera_mode=pycolmap.CameraMode.SINGLE, reader_options=reader,
+                              extraction_options=extraction, device=pycolmap.Device.cpu)
+
+
+# --------------------------------------------------------------------------- matching
+
+
+def pose_pairs(names: Sequence[str], poses: dict[str, MarkerPose], neighbours: int,
+               max_angle_deg: float = 60.0) -> list[tuple[str, str]]:
+    """Image pairs to match, from the marker-map camera poses.
+
+    Each posed image is paired with its ``neighbours`` nearest camera centres among
+    those whose viewing directions differ by less than ``max_angle_deg`` (they see
+    the same side of the limb). Images without a marker pose are paired with their
+    neighbours in frame order (half before, half after) and with the posed
+    images nearest to those in frame order."""
+    pairs: set[tuple[str, str]] = set()
+    posed = [n for n in names if n in poses]
+    if posed:
+        centres = np.array([poses[n].centre for n in posed])
+        axes = np.array([poses[n].axis for n in posed])
+        dist = np.linalg.norm(centres[:, None] - centres[None], axis=-1)
+        cos = np.clip(axes @ axes.T, -1.0, 1.0)
+        dist[cos < np.cos(np.radians(max_angle_deg))] = np.inf
+        np.fill_diagonal(dist, np.inf)
+        for i in range(len(posed)):
+            order = np.argsort(dist[i])[:neighbours]
+            for j in order:
+                if np.isfinite(dist[i, j]):
+                    a, b = sorted((posed[i], posed[int(j)]))
+                    pairs.add((a, b))
+    half = max(1, neighbours // 2)
+    for i, name in enumerate(names):
+        if name in poses:
+            continue
+        for j in range(max(0, i - half), min(len(names), i + half + 1)):
+            if j != i:
+                a, b = sorted((name, names[j]))
+                pairs.add((a, b))
+    return sorted(pairs)
+
+
+def _matching_options(threads: int) -> pycolmap.FeatureMatchingOptions:
+    opts = pycolmap.FeatureMatchingOptions()
+    opts.num_threads = threads
+    opts.use_gpu = False
+    return opts
+
+
+def match_features(
+    database: Path,
+    matcher: str,
+    names: Sequence[str],
+    poses: dict[str, MarkerPose],
+    neighbours: int,
+    threads: int,
+    pairs_file: Path,
+    max_pair_angle_deg: float = 60.0,
+) -> int:
+    """Match and verify image pairs in ``database``; return the number of pairs tried."""
+    verification = pycolmap.TwoViewGeometryOptions()
+    if matcher == "exhaustive":
+        pycolmap.match_exhaustive(database, matching_options=_matching_options(threads),
+                                  verification_options=verification, device=pycolmap.Device.cpu)
+        n = len(names)
+        return n * (n - 1) // 2
+    if matcher == "sequential":
+        seq = pycolmap.SequentialPairingOptions()
+        seq.overlap = neighbours
+        seq.quadratic_overlap = False
+        seq.loop_detection = False  # loop detection downloads a vocabulary tree
+        pycolmap.match_sequential(database, matching_options=_matching_options(threads),
+                                  pairing_options=seq, verification_options=verification,
+                                  device=pycolmap.Device.cpu)
+        n = len(names)
+        return sum(min(neighbours, n - 1 - i) for i in range(n))
+    if matcher == "poses":
+        pairs = pose_pairs(names, poses, neighbours, max_pair_angle_deg)
+        write_text(pairs_file, "".join(f"{a} {b}\n" for a, b in pairs))
+        imported = pycolmap.ImportedPairingOptions()
+        imported.match_list_path = pairs_file
+        pycolmap.match_image_pairs(database, matching_options=_matching_options(threads),
+                                   pairing_options=imported, verification_options=verification,
+                                   device=pycolmap.Device.cpu)
+        return len(pairs)
+    raise ValueError(f"unknown matcher {matcher!r}")
+
+
+# --------------------------------------------------------------------------- mapping
+
+
+def pipeline_options(threads: int, seed: int, min_model_size: int = 3
+                     ) -> pycolmap.IncrementalPipelineOptions:
+    """Incremental mapping with the intrinsics held fixed."""
+    opts = pycolmap.IncrementalPipelineOptions()
+    opts.ba_refine_focal_length = False
+    opts.ba_refine_principal_point = False
+    opts.ba_refine_extra_params = False
+    opts.mapper.abs_pose_refine_focal_length = False
+    opts.mapper.abs_pose_refine_extra_params = False
+    opts.num_threads = threads
+    opts.random_seed = seed
+    opts.min_model_size = min_model_size
+    opts.extract_colors = True
+    return opts
+
+
+def largest(models: dict[int, pycolmap.Reconstruction]) -> pycolmap.Reconstruction | None:
+    if not models:
+        return None
+    return max(models.values(), key=lambda r: (r.num_reg_images(), r.num_points3D()))
+
+
+def map_incremental(
+    database: Path,
+    images_dir: Path,
+    out_dir: Path,
+    threads: int,
+    seed: int,
+    init_pair: tuple[int, int] | None = None,
+) -> pycolmap.Reconstruction | None:
+    """COLMAP's incremental mapper; the largest model, or None."""
+    opts = pipeline_options(threads, seed)
+    if init_pair is not None:
+        opts.init_image_id1, opts.init_image_id2 = int(init_pair[0]), int(init_pair[1])
+    out_dir.mkdir(parents=True, exist_ok=True)
+    models = pycolmap.incremental_mapping(database, images_dir, out_dir, options=opts)
+    return largest(models)
+
+
+def database_images(database: Path) -> dict[str, int]:
+    """Image name -> image id in ``database``."""
+    with contextlib.closing(pycolmap.Database.open(database)) as db:
+        return {img.name: img.image_id for img in db.read_all_images()}
+
+
+def best_initial_pair(database: Path, poses: dict[str, MarkerPose],
+                      min_angle_deg: float = 8.0, max_angle_deg: float = 45.0,
+                      exclude: Sequence[tuple[int, int]] = ()) -> tuple[int, int] | None:
+    """The verified pair with the most inliers whose marker-map cameras see the limb
+    from directions ``min_angle_deg``-``max_angle_deg`` apart (a well-conditioned start);
+    without poses for a pair, only its inlier count counts."""
+    with contextlib.closing(pycolmap.Database.open(database)) as db:
+        names = {img.image_id: img.name for img in db.read_all_images()}
+        pair_ids, geometries = db.read_two_view_geometries()
+    skip = {tuple(sorted(p)) for p in exclude}
+    best: tuple[float, tuple[int, int]] | None = None
+    for pair_id, geom in zip(pair_ids, geometries, strict=True):
+        i1, i2 = pycolmap.pair_id_to_image_pair(pair_id)
+        if (min(i1, i2), max(i1, i2)) in skip:
+            continue
+        inliers = len(geom.inlier_matches)
+        if inliers < 30:
+            continue
+        score = float(inliers)
+        p1, p2 = poses.get(names.get(i1, "")), poses.get(names.get(i2, ""))
+        if p1 is not None and p2 is not None:
+            angle = np.degrees(np.arccos(np.clip(p1.axis @ p2.axis, -1.0, 1.0)))
+            if not min_angle_deg <= angle <= max_angle_deg:
+                continue
+        if best is None or score > best[0]:
+            best = (score, (int(i1), int(i2)))
+    return best[1] if best else None
+
+
+def map_from_poses(
+    database: Path,
+    images_dir: Path,
+    out_dir: Path,
+    poses: dict[str, MarkerPose],
+    threads: int,
+    seed: int,
+) -> pycolmap.Reconstruction | None:
+    """Triangulate with the marker-map poses, then bundle-adjust poses and points
+    (intrinsics fixed); images with too few points are deregistered."""
+    with contextlib.closing(pycolmap.Database.open(database)) as db:
+        cameras = db.read_all_cameras()
+        images = db.read_all_images()
+    if not cameras:
+        return None
+    rec = pycolmap.Reconstruction()
+    for cam in cameras:
+        rec.add_camera_with_trivial_rig(cam)
+    n_posed = 0
+    for img in images:
+        pose = poses.get(img.name)
+        if pose is None:
+            continue
+        image = pycolmap.Image(name=img.name, camera_id=img.camera_id, image_id=img.image_id)
+        cam_from_world = pycolmap.Rigid3d(pycolmap.Rotation3d(pose.R), pose.t.reshape(3, 1))
+        rec.add_image_with_trivial_frame(image, cam_from_world)
+        n_posed += 1
+    if n_posed < 2:
+        return None
+    opts = pipeline_options(threads, seed)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    rec = pycolmap.triangulate_points(rec, database, images_dir, out_dir, clear_points=True,
+                                      options=opts, refine_intrinsics=False)
+    ba = pycolmap.BundleAdjustmentOptions()
+    ba.refine_focal_length = False
+    ba.refine_principal_point = False
+    ba.refine_extra_params = False
+    ba.print_summary = False
+    ba.ceres.loss_function_type = pycolmap.LossFunctionType.CAUCHY
+    ba.ceres.solver_options.num_threads = threads
+    pycolmap.bundle_adjustment(rec, ba)
+    drop_weak_images(rec)
+    return rec if rec.num_reg_images() >= 2 else None
+
+
+def drop_weak_images(rec: pycolmap.Reconstruction, min_points: int = MIN_IMAGE_POINTS) -> None:
+    """Deregister images that see fewer than ``min_points`` triangulated points."""
+    for image_id in list(rec.reg_image_ids()):
+        image = rec.image(image_id)
+        if image.num_points3D < min_points:
+            rec.deregister_frame(image.frame_id)
+
+
+# --------------------------------------------------------------------------- alignment
+
+
+@dataclass
+class Alignment:
+    """Sim3 from the SfM frame to the marker frame and its camera-centre residuals (mm)."""
+
+    sim3: pycolmap.Sim3d | None
+    residuals_mm: dict[str, float] = field(default_factory=dict)
+    method: str = ""
+
+    @property
+    def median_mm(self) -> float:
+        return float(np.median(list(self.residuals_mm.values()))) if self.residuals_mm else np.inf
+
+    @property
+    def max_mm(self) -> float:
+        return float(np.max(list(self.residuals_mm.values()))) if self.residuals_mm else np.inf
+
+    @property
+    def scale(self) -> float:
+        return float(self.sim3.scale) if self.sim3 is not None else float("nan")
+
+    def summary(self) -> dict[str, Any]:
+        out: dict[str, Any] = {
+            "method": self.method,
+            "common_images": len(self.residuals_mm),
+            "residual_median_mm": round(self.median_mm, 4) if self.residuals_mm else None,
+            "residual_max_mm": round(self.max_mm, 4) if self.residuals_mm else None,
+            "scale": self.scale,
+        }
+        if self.sim3 is not None:
+            out["matrix"] = np.asarray(self.sim3.matrix()).tolist()
+        return out
+
+
+def camera_centres(rec: pycolmap.Reconstruction) -> dict[str, np.ndarray]:
+    return {img.name: np.asarray(img.projection_center()) for img in rec.images.values()
+            if img.has_pose}
+
+
+def centre_residuals(rec: pycolmap.Reconstruction, poses: dict[str, MarkerPose]
+                     ) -> dict[str, float]:
+    return {name: float(np.linalg.norm(c - poses[name].centre))
+            for name, c in camera_centres(rec).items() if name in poses}
+
+
+def align_to_markers(rec: pycolmap.Reconstruction, poses: dict[str, MarkerPose],
+                     ransac_max_error_mm: float, min_common: int = 3) -> Alignment:
+    """Estimate the SfM -> marker-frame Sim3 from camera centres and apply it to ``rec``.
+
+    RANSAC (``align_reconstruction_to_locations``, inlier threshold in mm) first;
+    if it finds no model, a least-squares Sim3 over all common centres, so the
+    residual can still be reported. ``rec`` is transformed in place only when a
+    Sim3 was found."""
+    centres = camera_centres(rec)
+    names = [n for n in centres if n in poses]
+    if len(names) < min_common:
+        return Alignment(None, {}, "none")
+    tgt = np.array([poses[n].centre for n in names])
+    ransac = pycolmap.RANSACOptions()
+    ransac.max_error = ransac_max_error_mm
+    ransac.min_inlier_ratio = 0.3
+    ransac.random_seed = 0
+    sim3 = pycolmap.align_reconstruction_to_locations(rec, names, tgt, min_common, ransac)
+    method = "ransac"
+    if sim3 is None:
+        src = np.array([centres[n] for n in names])
+        sim3 = pycolmap.estimate_sim3d(src, tgt)
+        method = "least-squares"
+    if sim3 is None:
+        return Alignment(None, {}, "failed")
+    rec.transform(sim3)
+    return Alignment(sim3, centre_residuals(rec, poses), method)
+
+
+# --------------------------------------------------------------------------- outputs
+
+
+def model_stats(rec: pycolmap.Reconstruction) -> dict[str, Any]:
+    return {
+        "registered": int(rec.num_reg_images()),
+        "points": int(rec.num_points3D()),
+        "mean_reprojection_error_px": round(float(rec.compute_mean_reprojection_error()), 4),
+        "mean_track_length": round(float(rec.compute_mean_track_length()), 3),
+        "mean_observations_per_image": round(float(rec.compute_mean_observations_per_reg_image()),
+                                             2),
+    }
+
+
+def write_model(rec: pycolmap.Reconstruction, binary_dir: Path, text_dir: Path,
+                points_ply: Path) -> None:
+    binary_dir.mkdir(parents=True, exist_ok=True)
+    text_dir.mkdir(parents=True, exist_ok=True)
+    rec.write_binary(str(binary_dir))
+    rec.write_text(str(text_dir))
+    rec.export_PLY(str(points_ply))
+
+
+def rings(heights: np.ndarray, gap_mm: float = 25.0) -> np.ndarray:
+    """Ring index of each camera: cameras grouped by height, a new ring at each gap."""
+    order = np.argsort(heights)
+    labels = np.zeros(len(heights), dtype=int)
+    ring = 0
+    for k in range(1, len(order)):
+        if heights[order[k]] - heights[order[k - 1]] > gap_mm:
+            ring += 1
+        labels[order[k]] = ring
+    return labels
+
+
+def plot_model(rec: pycolmap.Reconstruction, path: Path, max_points: int = 20000) -> None:
+    """Camera centres (coloured by ring) and sparse points, in the marker frame."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    by_name = camera_centres(rec)
+    centres = np.array([by_name[n] for n in sorted(by_name)]).reshape(-1, 3)
+    xyz = np.array([p.xyz for p in rec.points3D.values()]).reshape(-1, 3)
+    if len(xyz) > max_points:
+        xyz = xyz[np.random.default_rng(0).choice(len(xyz), max_points, replace=False)]
+    fig = plt.figure(figsize=(8, 7))
+    ax = fig.add_subplot(projection="3d")
+    if len(xyz):
+        ax.scatter(xyz[:, 0], xyz[:, 1], xyz[:, 2], s=0.3, c="0.4", alpha=0.5, label="points")
+    if len(centres):
+        ax.plot(centres[:, 0], centres[:, 1], centres[:, 2], lw=0.4, c="0.6")
+        labels = rings(centres[:, 2])
+        cmap = plt.get_cmap("tab10")
+        for ring in np.unique(labels):
+            sel = labels == ring
+            ax.scatter(centres[sel, 0], centres[sel, 1], centres[sel, 2], s=14,
+                       color=cmap(int(ring) % 10), label=f"ring {ring + 1}")
+        ax.legend(loc="upper left", fontsize=8, markerscale=2)
+    allp = np.vstack([a for a in (xyz, centres) if len(a)]) if (len(xyz) or len(centres)) else None
+    if allp is not None:
+        mid = (allp.max(0) + allp.min(0)) / 2
+        r = (allp.max(0) - allp.min(0)).max() / 2
+        ax.set_xlim(mid[0] - r, mid[0] + r)
+        ax.set_ylim(mid[1] - r, mid[1] + r)
+        ax.set_zlim(mid[2] - r, mid[2] + r)
+    ax.set_xlabel("x (mm)")
+    ax.set_ylabel("y (mm)")
+    ax.set_zlabel("z (mm)")
+    ax.set_title(f"{rec.num_reg_images()} cameras, {rec.num_points3D()} points (marker frame)")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with tempfile.NamedTemporaryFile(suffix=".png", dir=path.parent, delete=False) as tmp:
+        tmp_path = Path(tmp.name)
+    try:
+        fig.savefig(tmp_path, dpi=110)
+        tmp_path.chmod(0o644)
+        os.replace(tmp_path, path)
+    finally:
+        plt.close(fig)
+        tmp_path.unlink(missing_ok=True)
+
+
+# --------------------------------------------------------------------------- evaluation
+
+
+def load_truth_centres(path: Path) -> dict[str, np.ndarray]:
+    """Camera centres of a synthetic scan's ``ground_truth/cameras.json``, keyed by frame name."""
+    from limbscan.scanfolder import frame_name
+
+    data = read_json(path)
+    out = {}
+    for entry in data["frames"]:
+        R = np.asarray(entry["R"], dtype=np.float64).reshape(3, 3)
+        t = np.asarray(entry["t"], dtype=np.float64).reshape(3)
+        out[frame_name(int(entry["index"]))] = -R.T @ t
+    return out
+
+
+def ground_truth_errors(rec: pycolmap.Reconstruction, truth_centres: dict[str, np.ndarray],
+                        limb_mesh: Path | None = None, min_height_mm: float = 3.0,
+                        max_surface_mm: float = 10.0) -> dict[str, Any]:
+    """Accuracy of an aligned model against a synthetic scan's ground truth.
+
+    Camera centres: distance to the true centres (mm). Scale error: ``|s - 1|`` of the
+    least-squares Sim3 from the model's centres to the true ones. Points: unsigned
+    distance to the true limb surface of the points above ``min_height_mm`` (off the
+    base) and within ``max_surface_mm`` of it (so stray base points do not count)."""
+    centres = camera_centres(rec)
+    names = sorted(n for n in centres if n in truth_centres)
+    out: dict[str, Any] = {"frames_compared": len(names)}
+    if len(names) >= 3:
+        src = np.array([centres[n] for n in names])
+        tgt = np.array([truth_centres[n] for n in names])
+        err = np.linalg.norm(src - tgt, axis=1)
+        sim3 = pycolmap.estimate_sim3d(src, tgt)
+        out.update(centre_error_median_mm=float(np.median(err)),
+                   centre_error_max_mm=float(err.max()),
+                   scale_error_pct=(abs(float(sim3.scale) - 1.0) * 100.0
+                                    if sim3 is not None else None))
+    if limb_mesh is not None and rec.num_points3D():
+        import open3d as o3d
+
+        mesh = o3d.io.read_triangle_mesh(str(limb_mesh))
+        scene = o3d.t.geometry.RaycastingScene()
+        scene.add_triangles(o3d.t.geometry.TriangleMesh.from_legacy(mesh))
+        xyz = np.array([p.xyz for p in rec.points3D.values()])
+        xyz = xyz[xyz[:, 2] > min_height_mm]
+        if len(xyz):
+            d = scene.compute_distance(o3d.core.Tensor(xyz.astype(np.float32))).numpy()
+            near = d[d < max_surface_mm]
+            out.update(limb_points=int(len(near)),
+                       limb_point_distance_median_mm=(float(np.median(near)) if len(near)
+                                                      else None),
+                       limb_point_distance_p90_mm=(float(np.percentile(near, 90)) if len(near)
+                                                   else None))
+    return out

@@ -1,0 +1,206 @@
+"""A small rendered test scene for the `sfm` stage (used until `limbscan synth` scans exist).
+
+A limb-like solid of revolution on a flat base, both with a 3-D solid noise texture
+(so no UV mapping is needed), ray-cast with trimesh/embree at a low resolution
+from cameras on rings around the limb. Everything is in the marker frame (mm,
+base plane z = 0). The helpers write the upstream stage folders (01_frames,
+02_masks, 03_markers) the way stages A-C will, so the `sfm` stage can run on them.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+import trimesh
+
+from limbscan.scanfolder import ScanFolder, frame_name
+
+WIDTH, HEIGHT = 480, 270
+FX = FY = 420.0
+CX, CY = (WIDTH - 1) / 2.0, (HEIGHT - 1) / 2.0
+CAMERA_YAML = (f"model: PINHOLE\nwidth: {WIDTH}\nheight: {HEIGHT}\nfx: {FX}\nfy: {FY}\n"
+               f"cx: {CX}\ncy: {CY}\n")
+
+
+def limb_mesh(radius: float = 45.0, height: float = 150.0) -> trimesh.Trimesh:
+    """A watertight tapered limb with a rounded distal end, standing on z = 0."""
+    zs = np.linspace(0.0, height, 40)
+    taper = radius * (1.0 - 0.25 * zs / height)
+    cap = np.linspace(0.0, np.pi / 2, 12)[1:]
+    r_top = taper[-1]
+    profile_r = np.concatenate([[0.0], taper, r_top * np.cos(cap)])
+    profile_z = np.concatenate([[0.0], zs, height + 0.8 * r_top * np.sin(cap)])
+    profile_r[-1] = 0.0
+    linestring = np.column_stack([profile_r, profile_z])
+    mesh = trimesh.creation.revolve(linestring, sections=64)
+    mesh.fix_normals()
+    return mesh
+
+
+def base_mesh(radius: float = 150.0) -> trimesh.Trimesh:
+    base = trimesh.creation.cylinder(radius=radius, height=2.0, sections=64)
+    base.apply_translation([0.0, 0.0, -1.0])
+    return base
+
+
+def _lattice(ix: np.ndarray, iy: np.ndarray, iz: np.ndarray, seed: int) -> np.ndarray:
+    h = (ix * 73856093) ^ (iy * 19349663) ^ (iz * 83492791) ^ (seed * 2654435761)
+    h = (h ^ (h >> 13)) * 1274126177
+    return ((h ^ (h >> 16)) & 0xFFFF).astype(np.float64) / 65535.0
+
+
+def solid_noise(points: np.ndarray, scale: float, seed: int) -> np.ndarray:
+    """Trilinear value noise in [0, 1] with lattice spacing ``scale`` (mm)."""
+    p = points / scale
+    i0 = np.floor(p).astype(np.int64)
+    f = p - i0
+    f = f * f * (3.0 - 2.0 * f)
+    out = np.zeros(len(points))
+    for dx in (0, 1):
+        wx = f[:, 0] if dx else 1.0 - f[:, 0]
+        for dy in (0, 1):
+            wy = f[:, 1] if dy else 1.0 - f[:, 1]
+            for dz in (0, 1):
+                wz = f[:, 2] if dz else 1.0 - f[:, 2]
+                v = _lattice(i0[:, 0] + dx, i0[:, 1] + dy, i0[:, 2] + dz, seed)
+                out += wx * wy * wz * v
+    return out
+
+
+def texture(points: np.ndarray, seed: int) -> np.ndarray:
+    t = (solid_noise(points, 9.0, seed) + 0.6 * solid_noise(points, 4.0, seed + 1)
+         + 0.35 * solid_noise(points, 2.0, seed + 2))
+    t = (t - t.mean()) / (t.std() + 1e-9)
+    return np.clip(0.5 + 0.22 * t, 0.0, 1.0)
+
+
+def look_at(centre: np.ndarray, target: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """R, t (x_cam = R X + t, OpenCV axes) of a camera at ``centre`` looking at ``target``."""
+    z = target - centre
+    z /= np.linalg.norm(z)
+    x = np.cross(z, [0.0, 0.0, 1.0])
+    x /= np.linalg.norm(x)
+    y = np.cross(z, x)
+    R = np.stack([x, y, z])
+    return R, -R @ centre
+
+
+@dataclass
+class Scene:
+    limb: trimesh.Trimesh
+    base: trimesh.Trimesh
+    seed: int = 0
+
+    def render(self, R: np.ndarray, t: np.ndarray, supersample: int = 2
+               ) -> tuple[np.ndarray, np.ndarray]:
+        """Grey image (uint8) and object mask (255 on limb and base) for one camera."""
+        s = supersample
+        w, h = WIDTH * s, HEIGHT * s
+        u, v = np.meshgrid((np.arange(w) + 0.5) / s - 0.5, (np.arange(h) + 0.5) / s - 0.5)
+        d_cam = np.stack([(u - CX) / FX, (v - CY) / FY, np.ones_like(u)], -1).reshape(-1, 3)
+        d_world = d_cam @ R
+        d_world /= np.linalg.norm(d_world, axis=1, keepdims=True)
+        centre = -R.T @ t
+        origins = np.broadcast_to(centre, d_world.shape)
+        both = trimesh.util.concatenate([self.limb, self.base])
+        n_limb = len(self.limb.faces)
+        locs, rays, tris = both.ray.intersects_location(origins, d_world, multiple_hits=False)
+        grey = np.full(len(d_world), 0.08)
+        obj = np.zeros(len(d_world))
+        if len(rays):
+            normals = both.face_normals[tris]
+            light = np.array([0.3, -0.4, 0.85])
+            light /= np.linalg.norm(light)
+            shade = 0.55 + 0.45 * np.abs(normals @ light)
+            seed = np.where(tris < n_limb, self.seed, self.seed + 17)
+            tex = np.where(seed == self.seed, texture(locs, self.seed), texture(locs, self.seed + 17))
+            grey[rays] = tex * shade
+            obj[rays] = 1.0
+        img = grey.reshape(h, w)
+        msk = obj.reshape(h, w)
+        img = cv2.resize(img, (WIDTH, HEIGHT), interpolation=cv2.INTER_AREA)
+        msk = cv2.resize(msk, (WIDTH, HEIGHT), interpolation=cv2.INTER_AREA)
+        return (np.clip(img * 255.0, 0, 255).astype(np.uint8),
+                np.where(msk > 0.5, 255, 0).astype(np.uint8))
+
+
+def ring_cameras(n_per_ring: int = 10, elevations_deg: tuple[float, ...] = (20.0, 45.0),
+                 distance: float = 380.0, target_z: float = 75.0,
+                 ) -> list[tuple[np.ndarray, np.ndarray]]:
+    """Cameras on rings around the limb, ordered ring by ring like a video."""
+    target = np.array([0.0, 0.0, target_z])
+    out = []
+    for k, elev in enumerate(elevations_deg):
+        e = np.radians(elev)
+        for i in range(n_per_ring):
+            a = 2 * np.pi * (i + 0.5 * k) / n_per_ring
+            c = target + distance * np.array([np.cos(e) * np.cos(a), np.cos(e) * np.sin(a),
+                                              np.sin(e)])
+            out.append(look_at(c, target))
+    return out
+
+
+def perturb(R: np.ndarray, t: np.ndarray, rng: np.random.Generator, pos_mm: float = 0.3,
+            rot_deg: float = 0.05) -> tuple[np.ndarray, np.ndarray]:
+    """Marker-map-like pose noise: ~pos_mm on the centre, ~rot_deg on the rotation."""
+    dR = cv2.Rodrigues(rng.normal(0.0, np.radians(rot_deg), 3))[0]
+    c = -R.T @ t + rng.normal(0.0, pos_mm, 3)
+    R2 = dR @ R
+    return R2, -R2 @ c
+
+
+def write_scan(root: Path, cameras: list[tuple[np.ndarray, np.ndarray]], scene: Scene,
+               noise_seed: int = 1, blank_masks: tuple[int, ...] = (),
+               marker_poses: list[tuple[np.ndarray, np.ndarray]] | None = None,
+               ) -> tuple[Path, ScanFolder]:
+    """Write a scan folder and the finished 01_frames/02_masks/03_markers for it.
+
+    Returns the input folder and the ScanFolder (work folder ``root/work``)."""
+    inp = root / "scan"
+    inp.mkdir(parents=True, exist_ok=True)
+    (inp / "camera.yaml").write_text(CAMERA_YAML)
+    (inp / "video.mp4").write_bytes(b"\x00\x00\x00\x18ftypmp42")  # never decoded by `sfm`
+    scan = ScanFolder(inp, root / "work")
+    scan.create()
+    scan.frames_dir.mkdir(parents=True, exist_ok=True)
+    scan.masks_dir.mkdir(parents=True, exist_ok=True)
+    scan.marker_cameras.parent.mkdir(parents=True, exist_ok=True)
+    rng = np.random.default_rng(noise_seed)
+    frames = {}
+    truth = []
+    poses = marker_poses if marker_poses is not None else cameras
+    for i, ((R, t), (Rm, tm)) in enumerate(zip(cameras, poses, strict=True)):
+        img, msk = scene.render(R, t)
+        name = frame_name(i * 10)
+        cv2.imwrite(str(scan.frames_dir / name), img)
+        if i in blank_masks:
+            msk[:] = 0
+        cv2.imwrite(str(scan.mask_path(name)), msk)
+        Rn, tn = perturb(Rm, tm, rng)
+        frames[name] = {"R": Rn.tolist(), "t": tn.tolist(), "n_tags": 8, "rms_px": 0.3}
+        truth.append({"index": i * 10, "R": R.tolist(), "t": t.tolist()})
+    scan.frames_camera.write_text(json.dumps({"model": "PINHOLE", "width": WIDTH,
+                                              "height": HEIGHT, "fx": FX, "fy": FY,
+                                              "cx": CX, "cy": CY}))
+    scan.marker_cameras.write_text(json.dumps({"frames": frames}))
+    (root / "truth.json").write_text(json.dumps({"frames": truth}))
+    return inp, scan
+
+
+def test_render_projects_consistently() -> None:
+    """The mask edge of the limb seen from the side matches its projected silhouette."""
+    scene = Scene(limb_mesh(), base_mesh(radius=60.0))
+    R, t = look_at(np.array([400.0, 0.0, 75.0]), np.array([0.0, 0.0, 75.0]))
+    img, msk = scene.render(R, t)
+    assert img.shape == (HEIGHT, WIDTH) and msk.dtype == np.uint8
+    # the limb's widest radius (45 mm at z=0) sits 400 mm away: projected half-width in px
+    row = msk[int(CY)]
+    cols = np.flatnonzero(row)
+    half = (cols.max() - cols.min() + 1) / 2.0
+    expected = FX * 45.0 * (1 - 0.25 * 0.5) / np.sqrt(400.0**2 - (45.0 * 0.875) ** 2)
+    assert abs(half - expected) < 2.0
+    assert img[msk > 0].std() > 20  # textured
