@@ -81,6 +81,14 @@ class MarkersConfig:
     """Scale of the robust loss, in pixels."""
     max_frame_rms_px: float = 3.0
     """Frames whose corner reprojection RMS exceeds this after optimisation are dropped."""
+    max_observation_rms_px: float = 2.0
+    """A single marker observation above this RMS (px) is a misdetection and is dropped."""
+    marker_ids: tuple[int, ...] = ()
+    """Ids printed on the base (empty: any id of the dictionary); other ids are rejected."""
+    min_marker_px: float = 8.0
+    """Detections with a side shorter than this (px) are rejected."""
+    min_tag_frames: int = 2
+    """Tags seen in fewer frames than this are left out of the map."""
 
 
 @dataclass(frozen=True)

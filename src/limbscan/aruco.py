@@ -1,0 +1,615 @@
+"""ArUco marker maps: detection, per-tag and multi-tag PnP, incremental map building,
+joint optimisation of all tag and camera poses, and the marker frame.
+
+The workflow follows the idea of pytagmapper: every tag is a rigid square of known
+side with its own 6-DoF pose, every image a camera with its own 6-DoF pose, and all
+of them are optimised together by minimising the reprojection error of the tag
+corners (``scipy.optimize.least_squares`` with a sparse Jacobian and a robust loss).
+
+Conventions
+-----------
+* A tag's own frame has its centre at the origin, x to the right, y up and z out of
+  the printed face (toward the camera); its corners in ArUco order (TL, TR, BR, BL)
+  are ``(-s/2, s/2, 0), (s/2, s/2, 0), (s/2, -s/2, 0), (-s/2, -s/2, 0)``.
+* Poses are 4x4 matrices. ``tags[i]`` maps tag ``i``'s frame to the map frame;
+  ``cameras[name]`` maps the map frame to the camera (x_cam = R X + t, OpenCV).
+* Corner observations are undistorted pixel coordinates of a pinhole camera ``K``
+  (OpenCV convention: pixel centres at integers).
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Iterable, Mapping, Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import cv2
+import numpy as np
+from scipy.optimize import least_squares
+from scipy.sparse import lil_matrix
+from scipy.spatial.transform import Rotation
+
+from limbscan.errors import ConfigError
+
+log = logging.getLogger(__name__)
+
+Corners = np.ndarray  # (4, 2) float64, ArUco order
+FrameObservations = dict[int, Corners]
+
+
+# ---------------------------------------------------------------------------- dictionaries
+def dictionary_names() -> list[str]:
+    """Names of OpenCV's predefined ArUco/AprilTag dictionaries."""
+    return sorted(n for n in dir(cv2.aruco) if n.startswith("DICT_") and
+                  isinstance(getattr(cv2.aruco, n), int))
+
+
+def get_dictionary(name: str) -> cv2.aruco.Dictionary:
+    """The predefined dictionary called ``name`` (e.g. ``DICT_4X4_50``)."""
+    value = getattr(cv2.aruco, name, None) if name.startswith("DICT_") else None
+    if not isinstance(value, int):
+        raise ConfigError(f"unknown ArUco dictionary '{name}'",
+                          f"use one of OpenCV's predefined names, e.g. {', '.join(dictionary_names()[:6])}")
+    return cv2.aruco.getPredefinedDictionary(value)
+
+
+def dictionary_size(dictionary: cv2.aruco.Dictionary) -> int:
+    return int(dictionary.bytesList.shape[0])
+
+
+def square_points(size: float) -> np.ndarray:
+    """Corners of a tag of side ``size`` in its own frame, ArUco order (TL, TR, BR, BL)."""
+    h = size / 2.0
+    return np.array([[-h, h, 0.0], [h, h, 0.0], [h, -h, 0.0], [-h, -h, 0.0]])
+
+
+# ---------------------------------------------------------------------------- detection
+@dataclass
+class DetectionResult:
+    """Markers found in one image (corners undistorted when a distortion model is given)."""
+
+    tags: FrameObservations = field(default_factory=dict)
+    rejected: list[dict[str, Any]] = field(default_factory=list)
+
+
+class MarkerDetector:
+    """ArUco detection with sub-pixel corner refinement and sanity checks.
+
+    A detection is rejected when its id is not among ``expected_ids`` (when given),
+    when the same id appears twice in one image, or when its quad is degenerate (not
+    convex, a side shorter than ``min_side_px``, or a side ratio under ``min_side_ratio``).
+    """
+
+    def __init__(self, dictionary: str, expected_ids: Iterable[int] | None = None,
+                 min_side_px: float = 8.0, min_side_ratio: float = 0.2) -> None:
+        self.dictionary_name = dictionary
+        self.dictionary = get_dictionary(dictionary)
+        n = dictionary_size(self.dictionary)
+        ids = set(int(i) for i in expected_ids) if expected_ids else set(range(n))
+        bad = sorted(i for i in ids if not 0 <= i < n)
+        if bad:
+            raise ConfigError(f"marker ids {bad} do not exist in {dictionary} (ids 0..{n - 1})",
+                              "fix markers.marker_ids or the dictionary in scan.yaml")
+        self.expected_ids = ids
+        self.min_side_px = min_side_px
+        self.min_side_ratio = min_side_ratio
+        params = cv2.aruco.DetectorParameters()
+        params.cornerRefinementMethod = cv2.aruco.CORNER_REFINE_SUBPIX
+        params.cornerRefinementWinSize = 4
+        params.cornerRefinementMaxIterations = 60
+        params.cornerRefinementMinAccuracy = 0.005
+        self.detector = cv2.aruco.ArucoDetector(self.dictionary, params)
+
+    def detect(self, image: np.ndarray, K: np.ndarray | None = None,
+               dist: np.ndarray | None = None) -> DetectionResult:
+        gray = image if image.ndim == 2 else cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)
+        corners, ids, _ = self.detector.detectMarkers(gray)
+        out = DetectionResult()
+        if ids is None:
+            return out
+        found: dict[int, list[np.ndarray]] = {}
+        for c, i in zip(corners, ids.ravel(), strict=True):
+            found.setdefault(int(i), []).append(np.asarray(c, np.float64).reshape(4, 2))
+        for tag_id, quads in sorted(found.items()):
+            if tag_id not in self.expected_ids:
+                out.rejected.append({"id": tag_id, "reason": "id not expected on the base"})
+                continue
+            if len(quads) > 1:
+                out.rejected.append({"id": tag_id, "reason": f"seen {len(quads)} times in one image"})
+                continue
+            reason = quad_problem(quads[0], self.min_side_px, self.min_side_ratio)
+            if reason:
+                out.rejected.append({"id": tag_id, "reason": reason})
+                continue
+            q = refine_corners(gray, quads[0], self.dictionary.markerSize + 2)
+            if K is not None and dist is not None and np.any(dist != 0):
+                q = cv2.undistortPoints(q.reshape(-1, 1, 2), K, dist, P=K).reshape(4, 2)
+            out.tags[tag_id] = q
+        return out
+
+
+def refine_corners(gray: np.ndarray, quad: np.ndarray, cells: int, iterations: int = 3) -> np.ndarray:
+    """Corners as intersections of straight lines fitted to the four outer edges.
+
+    OpenCV's corner refinements pull the corners of a blurred black square inward by
+    a few tenths of a pixel, which biases the scale by about one per cent for small
+    markers. Here every side is sampled away from its corners; along each sample's
+    normal the edge sits at the centroid of the (dark-to-light) intensity gradient;
+    a total-least-squares line through those edge points per side and the
+    intersections of neighbouring lines give the corners. ``cells`` is the number of
+    modules across the marker (bits + 2 border cells). Falls back to ``quad`` when
+    the edges cannot be measured.
+    """
+    img = gray.astype(np.float32)
+    quad = np.asarray(quad, np.float64)
+    side = float(np.mean(np.linalg.norm(quad - np.roll(quad, -1, axis=0), axis=1)))
+    half = float(np.clip(0.45 * side / cells, 1.0, 4.0))
+    offs = np.arange(-half, half + 1e-9, 0.25)
+    centre = quad.mean(axis=0)
+    lines = []
+    for k in range(4):
+        a, b = quad[k], quad[(k + 1) % 4]
+        d = (b - a) / np.linalg.norm(b - a)
+        n = np.array([d[1], -d[0]])
+        if n @ (0.5 * (a + b) - centre) < 0:
+            n = -n
+        ts = np.linspace(0.2, 0.8, max(6, int(np.linalg.norm(b - a) / 1.5)))
+        pts = a + ts[:, None] * (b - a)
+        shift = np.zeros(len(pts))
+        for _ in range(iterations):
+            base = pts + shift[:, None] * n
+            samples = base[:, None, :] + offs[None, :, None] * n  # (m, k, 2)
+            prof = cv2.remap(img, samples[..., 0].astype(np.float32), samples[..., 1].astype(np.float32),
+                             cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+            grad = np.clip(np.diff(prof, axis=1), 0.0, None)  # dark inside -> light outside
+            mid = 0.5 * (offs[1:] + offs[:-1])
+            weight = grad.sum(axis=1)
+            ok = weight > 1e-3
+            step = np.where(ok, (grad * mid).sum(axis=1) / np.maximum(weight, 1e-9), 0.0)
+            shift += np.clip(step, -1.0, 1.0)
+        good = np.abs(shift) < 2.0
+        if good.sum() < 4:
+            return quad
+        edge = pts[good] + shift[good, None] * n
+        mean = edge.mean(axis=0)
+        _, _, vt = np.linalg.svd(edge - mean)
+        normal = vt[1]
+        lines.append(np.array([normal[0], normal[1], -normal @ mean]))
+    out = np.empty((4, 2))
+    for k in range(4):
+        p = np.cross(lines[k - 1], lines[k])  # corner k joins side k-1 and side k
+        if abs(p[2]) < 1e-12:
+            return quad
+        out[k] = p[:2] / p[2]
+    if np.max(np.linalg.norm(out - quad, axis=1)) > max(2.0, 0.1 * side):
+        return quad
+    return out
+
+
+def quad_problem(quad: np.ndarray, min_side_px: float, min_side_ratio: float) -> str:
+    """Why a detected quad is not a trustworthy marker ('' when it is)."""
+    sides = np.linalg.norm(quad - np.roll(quad, -1, axis=0), axis=1)
+    if not np.all(np.isfinite(quad)):
+        return "non-finite corners"
+    if sides.min() < min_side_px:
+        return f"too small ({sides.min():.1f} px side)"
+    if sides.min() < min_side_ratio * sides.max():
+        return f"too oblique (side ratio {sides.min() / sides.max():.2f})"
+    if not cv2.isContourConvex(quad.astype(np.float32).reshape(-1, 1, 2)):
+        return "not convex"
+    return ""
+
+
+# ---------------------------------------------------------------------------- poses
+def pose_matrix(R: np.ndarray, t: np.ndarray) -> np.ndarray:
+    T = np.eye(4)
+    T[:3, :3] = R
+    T[:3, 3] = np.asarray(t).ravel()
+    return T
+
+
+def invert(T: np.ndarray) -> np.ndarray:
+    R, t = T[:3, :3], T[:3, 3]
+    return pose_matrix(R.T, -R.T @ t)
+
+
+def project(K: np.ndarray, T_cam: np.ndarray, X: np.ndarray) -> np.ndarray:
+    """Pixel coordinates of world points ``X`` (n, 3) in a camera ``T_cam``."""
+    Xc = X @ T_cam[:3, :3].T + T_cam[:3, 3]
+    z = Xc[:, 2:3]
+    z = np.where(np.abs(z) < 1e-9, 1e-9, z)
+    uv = Xc[:, :2] / z
+    return uv * np.array([K[0, 0], K[1, 1]]) + np.array([K[0, 2], K[1, 2]])
+
+
+def rms(residuals: np.ndarray) -> float:
+    r = np.asarray(residuals).reshape(-1, 2)
+    return float(np.sqrt(np.mean(np.sum(r * r, axis=1)))) if len(r) else 0.0
+
+
+def tag_pose_candidates(corners: Corners, K: np.ndarray, size: float) -> list[tuple[np.ndarray, float]]:
+    """The (up to two) IPPE-square poses of one tag in a camera, best first.
+
+    Returns ``[(T_cam_tag, rms_px), ...]``; the second solution is the mirror
+    ambiguity of a planar square, kept so that a map can resolve it.
+    """
+    n, rvecs, tvecs, _ = cv2.solvePnPGeneric(
+        square_points(size), corners.reshape(4, 1, 2), K, None, flags=cv2.SOLVEPNP_IPPE_SQUARE)
+    out = []
+    for k in range(int(n)):
+        R, _ = cv2.Rodrigues(rvecs[k])
+        T = pose_matrix(R, tvecs[k])
+        if T[2, 3] <= 0:
+            continue
+        out.append((T, rms(project(K, T, square_points(size)) - corners)))
+    out.sort(key=lambda p: p[1])
+    return out
+
+
+# ---------------------------------------------------------------------------- map
+@dataclass
+class MarkerMap:
+    """Tag poses (tag -> map) and camera poses (map -> camera), in millimetres."""
+
+    size_mm: float
+    tags: dict[int, np.ndarray]
+    cameras: dict[str, np.ndarray]
+
+    def tag_corners(self, tag_id: int) -> np.ndarray:
+        T = self.tags[tag_id]
+        return square_points(self.size_mm) @ T[:3, :3].T + T[:3, 3]
+
+    def tag_centre(self, tag_id: int) -> np.ndarray:
+        return self.tags[tag_id][:3, 3].copy()
+
+    def camera_centre(self, name: str) -> np.ndarray:
+        T = self.cameras[name]
+        return -T[:3, :3].T @ T[:3, 3]
+
+    def transformed(self, T_new_old: np.ndarray) -> MarkerMap:
+        """The same map expressed in another frame (a rigid transform new <- old)."""
+        inv = invert(T_new_old)
+        return MarkerMap(self.size_mm,
+                         {i: T_new_old @ T for i, T in self.tags.items()},
+                         {n: T @ inv for n, T in self.cameras.items()})
+
+
+def tag_groups(observations: Mapping[str, FrameObservations]) -> list[list[int]]:
+    """Groups of tags connected by being seen together in some image (largest first)."""
+    parent: dict[int, int] = {}
+
+    def find(a: int) -> int:
+        while parent[a] != a:
+            parent[a] = parent[parent[a]]
+            a = parent[a]
+        return a
+
+    for tags in observations.values():
+        ids = list(tags)
+        for i in ids:
+            parent.setdefault(i, i)
+        for i in ids[1:]:
+            ra, rb = find(ids[0]), find(i)
+            if ra != rb:
+                parent[rb] = ra
+    groups: dict[int, list[int]] = {}
+    for i in parent:
+        groups.setdefault(find(i), []).append(i)
+    return sorted((sorted(g) for g in groups.values()), key=lambda g: (-len(g), g[0]))
+
+
+def _camera_from_map(tags_seen: FrameObservations, m: MarkerMap, K: np.ndarray) -> np.ndarray | None:
+    """Multi-tag PnP of one image against the tags already in the map.
+
+    Candidates come from every known tag's two IPPE solutions; the one with the lowest
+    reprojection error over all known corners seeds a Levenberg-Marquardt refinement.
+    """
+    known = [i for i in tags_seen if i in m.tags]
+    if not known:
+        return None
+    obj = np.concatenate([m.tag_corners(i) for i in known])
+    img = np.concatenate([tags_seen[i] for i in known])
+    best: tuple[float, np.ndarray] | None = None
+    for i in known:
+        for T_cam_tag, _ in tag_pose_candidates(tags_seen[i], K, m.size_mm):
+            T = T_cam_tag @ invert(m.tags[i])
+            e = rms(project(K, T, obj) - img)
+            if best is None or e < best[0]:
+                best = (e, T)
+    if best is None:
+        return None
+    T = best[1]
+    rvec, _ = cv2.Rodrigues(T[:3, :3])
+    rvec, tvec = cv2.solvePnPRefineLM(obj.reshape(-1, 1, 3), img.reshape(-1, 1, 2), K, None,
+                                      rvec.copy(), T[:3, 3].reshape(3, 1).copy())
+    T_ref = pose_matrix(cv2.Rodrigues(rvec)[0], tvec)
+    if rms(project(K, T_ref, obj) - img) <= best[0]:
+        return T_ref
+    return T
+
+
+def _mean_normal(m: MarkerMap) -> np.ndarray:
+    n = np.sum([T[:3, 2] for T in m.tags.values()], axis=0)
+    return np.asarray(n / max(np.linalg.norm(n), 1e-12))
+
+
+def _add_tag(tag_id: int, corners: Corners, T_cam_map: np.ndarray, m: MarkerMap, K: np.ndarray,
+             ambiguity_ratio: float = 2.0) -> None:
+    """Place a new tag in the map from one image whose camera pose is known.
+
+    IPPE's two solutions are resolved by reprojection error; when they are about as
+    good (ratio under ``ambiguity_ratio``), by agreement with the normals of the map.
+    """
+    cands = [(invert(T_cam_map) @ T, e) for T, e in tag_pose_candidates(corners, K, m.size_mm)]
+    if not cands:
+        return
+    choice = cands[0][0]
+    if len(cands) == 2 and m.tags and cands[1][1] < ambiguity_ratio * max(cands[0][1], 1e-3):
+        normal = _mean_normal(m)
+        choice = max(cands, key=lambda c: float(c[0][:3, 2] @ normal))[0]
+    m.tags[tag_id] = choice
+
+
+def build_map(observations: Mapping[str, FrameObservations], K: np.ndarray, size_mm: float,
+              ) -> MarkerMap:
+    """Incremental initial map: start from the image seeing most tags, then keep adding
+    the image that sees most tags already in the map (registering it by multi-tag PnP
+    and placing the new tags it sees). Images that cannot be registered are left out.
+    """
+    frames = {n: t for n, t in observations.items() if t}
+    m = MarkerMap(size_mm, {}, {})
+    if not frames:
+        return m
+    seed = max(frames, key=lambda n: (len(frames[n]), -sorted(frames).index(n)))
+    seen = frames[seed]
+    # reference tag: the least ambiguous one (largest ratio between its two IPPE errors)
+    def ambiguity(i: int) -> float:
+        c = tag_pose_candidates(seen[i], K, size_mm)
+        return c[1][1] / max(c[0][1], 1e-6) if len(c) > 1 else 1e6
+    ref = max(seen, key=ambiguity)
+    cands = tag_pose_candidates(seen[ref], K, size_mm)
+    m.tags[ref] = np.eye(4)
+    m.cameras[seed] = cands[0][0]
+    for i, c in seen.items():
+        if i != ref:
+            _add_tag(i, c, m.cameras[seed], m, K)
+    refined = _camera_from_map(seen, m, K)
+    if refined is not None:
+        m.cameras[seed] = refined
+    remaining = set(frames) - {seed}
+    while remaining:
+        def overlap(n: str) -> tuple[int, int, str]:
+            return (sum(1 for i in frames[n] if i in m.tags), len(frames[n]), n)
+        nxt = max(remaining, key=overlap)
+        if overlap(nxt)[0] == 0:
+            break
+        remaining.discard(nxt)
+        T = _camera_from_map(frames[nxt], m, K)
+        if T is None:
+            continue
+        m.cameras[nxt] = T
+        for i, c in frames[nxt].items():
+            if i not in m.tags:
+                _add_tag(i, c, T, m, K)
+    return m
+
+
+# ---------------------------------------------------------------------------- optimisation
+@dataclass
+class Residuals:
+    """Reprojection residuals (px) per (image, tag) observation, after optimisation."""
+
+    per_observation: dict[tuple[str, int], np.ndarray]
+
+    def frame_rms(self, name: str) -> float:
+        r = [v for (n, _), v in self.per_observation.items() if n == name]
+        return rms(np.concatenate(r)) if r else 0.0
+
+    def tag_rms(self, tag_id: int) -> float:
+        r = [v for (_, i), v in self.per_observation.items() if i == tag_id]
+        return rms(np.concatenate(r)) if r else 0.0
+
+    def overall_rms(self) -> float:
+        return rms(np.concatenate(list(self.per_observation.values()))) if self.per_observation else 0.0
+
+
+def optimise_map(m: MarkerMap, observations: Mapping[str, FrameObservations], K: np.ndarray,
+                 loss: str = "huber", loss_scale_px: float = 1.0, max_nfev: int = 200,
+                 ) -> tuple[MarkerMap, Residuals]:
+    """Jointly refine every tag pose and every camera pose of ``m``.
+
+    Minimises the corner reprojection error of all observations of mapped tags in
+    mapped images with ``scipy.optimize.least_squares`` (trust-region reflective, a
+    sparse Jacobian pattern, a robust ``loss`` of scale ``loss_scale_px``). The first
+    tag of the map stays fixed (it fixes the gauge; the scale comes from the tag side).
+    """
+    cams = sorted(m.cameras)
+    ref = next(iter(m.tags))
+    free_tags = sorted(i for i in m.tags if i != ref)
+    cam_index = {n: k for k, n in enumerate(cams)}
+    tag_index = {i: k for k, i in enumerate(free_tags)}
+    obs = [(n, i, c) for n in cams for i, c in sorted(observations[n].items()) if i in m.tags]
+    if not obs:
+        return m, Residuals({})
+    o_cam = np.array([cam_index[n] for n, _, _ in obs])
+    o_tag = np.array([tag_index.get(i, -1) for _, i, _ in obs])
+    o_uv = np.stack([c for _, _, c in obs])  # (n_obs, 4, 2)
+    sq = square_points(m.size_mm)
+    nc, nt = len(cams), len(free_tags)
+
+    def pack() -> np.ndarray:
+        x = np.zeros(6 * (nc + nt))
+        for k, n in enumerate(cams):
+            x[6 * k:6 * k + 3] = Rotation.from_matrix(m.cameras[n][:3, :3]).as_rotvec()
+            x[6 * k + 3:6 * k + 6] = m.cameras[n][:3, 3]
+        for k, i in enumerate(free_tags):
+            j = 6 * (nc + k)
+            x[j:j + 3] = Rotation.from_matrix(m.tags[i][:3, :3]).as_rotvec()
+            x[j + 3:j + 6] = m.tags[i][:3, 3]
+        return x
+
+    T_ref = m.tags[ref]
+
+    def unpack(x: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        c = x[:6 * nc].reshape(nc, 6)
+        t = x[6 * nc:].reshape(nt, 6)
+        Rc = Rotation.from_rotvec(c[:, :3]).as_matrix()
+        Rt = Rotation.from_rotvec(t[:, :3]).as_matrix() if nt else np.zeros((0, 3, 3))
+        Rt = np.concatenate([Rt, T_ref[None, :3, :3]])  # index -1 -> reference tag
+        tt = np.concatenate([t[:, 3:], T_ref[None, :3, 3]])
+        return Rc, c[:, 3:], Rt, tt
+
+    def residuals(x: np.ndarray) -> np.ndarray:
+        Rc, tc, Rt, tt = unpack(x)
+        Xw = np.einsum("oij,kj->oki", Rt[o_tag], sq) + tt[o_tag][:, None, :]
+        Xc = np.einsum("oij,okj->oki", Rc[o_cam], Xw) + tc[o_cam][:, None, :]
+        z = np.maximum(Xc[..., 2], 1e-6)
+        u = K[0, 0] * Xc[..., 0] / z + K[0, 2]
+        v = K[1, 1] * Xc[..., 1] / z + K[1, 2]
+        return (np.stack([u, v], axis=-1) - o_uv).ravel()
+
+    sparsity = lil_matrix((8 * len(obs), 6 * (nc + nt)), dtype=np.int8)
+    for k in range(len(obs)):
+        rows = slice(8 * k, 8 * k + 8)
+        sparsity[rows, 6 * o_cam[k]:6 * o_cam[k] + 6] = 1
+        if o_tag[k] >= 0:
+            j = 6 * (nc + o_tag[k])
+            sparsity[rows, j:j + 6] = 1
+    result = least_squares(residuals, pack(), jac="2-point", jac_sparsity=sparsity.tocsr(),
+                           loss=loss, f_scale=loss_scale_px, x_scale="jac", method="trf",
+                           max_nfev=max_nfev, xtol=1e-10, ftol=1e-10)
+    log.debug("marker map optimisation: %s, cost %.4g -> %.4g, %d evaluations",
+              result.message, 0.5 * np.sum(residuals(pack()) ** 2), result.cost, result.nfev)
+    Rc, tc, Rt, tt = unpack(result.x)
+    new = MarkerMap(m.size_mm,
+                    {ref: T_ref.copy(), **{i: pose_matrix(Rt[k], tt[k]) for i, k in tag_index.items()}},
+                    {n: pose_matrix(Rc[k], tc[k]) for n, k in cam_index.items()})
+    r = residuals(result.x).reshape(len(obs), 4, 2)
+    return new, Residuals({(n, i): r[k] for k, (n, i, _) in enumerate(obs)})
+
+
+# ---------------------------------------------------------------------------- marker frame
+def marker_frame(m: MarkerMap) -> np.ndarray:
+    """The rigid transform (marker frame <- map frame) of the project's world frame.
+
+    The markers' plane (least-squares plane through the tag centres; the mean tag
+    normal for fewer than three tags or collinear tags) is z = 0, z points to the side
+    the cameras are on, the origin is the centroid of the tag centres and x points
+    toward the centre of the lowest-id tag, projected into the plane.
+    """
+    ids = sorted(m.tags)
+    centres = np.stack([m.tag_centre(i) for i in ids])
+    origin = centres.mean(axis=0)
+    normal = _mean_normal(m)
+    if len(ids) >= 3:
+        _, s, vt = np.linalg.svd(centres - origin)
+        if s[1] > 1e-3 * max(s[0], 1e-12):
+            normal = vt[2]
+    elif len(ids) == 2:
+        d = centres[1] - centres[0]
+        d /= np.linalg.norm(d)
+        normal = normal - (normal @ d) * d
+        normal /= np.linalg.norm(normal)
+    if m.cameras:
+        heights = [(m.camera_centre(n) - origin) @ normal for n in m.cameras]
+        if np.median(heights) < 0:
+            normal = -normal
+    elif normal @ _mean_normal(m) < 0:
+        normal = -normal
+    x = m.tag_centre(ids[0]) - origin
+    x -= (x @ normal) * normal
+    if np.linalg.norm(x) < 1e-9:  # one tag at the origin: use its own x axis
+        x = m.tags[ids[0]][:3, 0] - (m.tags[ids[0]][:3, 0] @ normal) * normal
+    x /= np.linalg.norm(x)
+    y = np.cross(normal, x)
+    R = np.stack([x, y, normal])
+    return pose_matrix(R, -R @ origin)
+
+
+# ---------------------------------------------------------------------------- diagnostics
+def triangulate(K: np.ndarray, poses: Sequence[np.ndarray], uv: np.ndarray) -> np.ndarray:
+    """Linear (DLT) triangulation of one point seen at ``uv`` (n, 2) by cameras ``poses``."""
+    rows = []
+    for T, (u, v) in zip(poses, uv, strict=True):
+        P = K @ T[:3, :]
+        rows += [u * P[2] - P[0], v * P[2] - P[1]]
+    _, _, vt = np.linalg.svd(np.asarray(rows))
+    X = vt[-1]
+    return np.asarray(X[:3] / X[3])
+
+
+def free_side_lengths(m: MarkerMap, observations: Mapping[str, FrameObservations], K: np.ndarray,
+                      ) -> dict[int, float]:
+    """Mean side length (mm) of every tag whose corners are triangulated freely from the
+    optimised cameras (no square constraint): a check of the scale's consistency."""
+    out: dict[int, float] = {}
+    for i in sorted(m.tags):
+        views = [(m.cameras[n], observations[n][i]) for n in m.cameras if i in observations[n]]
+        if len(views) < 2:
+            continue
+        P = np.stack([triangulate(K, [v[0] for v in views], np.stack([v[1][k] for v in views]))
+                      for k in range(4)])
+        out[i] = float(np.mean(np.linalg.norm(P - np.roll(P, -1, axis=0), axis=1)))
+    return out
+
+
+# ---------------------------------------------------------------------------- whole solve
+@dataclass
+class MapSolution:
+    """A marker map in the marker frame with its residuals and what was left out."""
+
+    map: MarkerMap
+    residuals: Residuals
+    rejected_frames: dict[str, str]
+    dropped_observations: list[tuple[str, int, float]]
+    dropped_tags: dict[int, str]
+
+
+def solve_map(observations: Mapping[str, FrameObservations], K: np.ndarray, size_mm: float,
+              loss: str = "huber", loss_scale_px: float = 1.0, max_observation_rms_px: float = 2.0,
+              max_frame_rms_px: float = 3.0, min_tag_frames: int = 2) -> MapSolution:
+    """Build, optimise and clean a marker map, expressed in the marker frame.
+
+    Tags seen in fewer than ``min_tag_frames`` images are left out; after a first joint
+    optimisation, single observations with a reprojection RMS above
+    ``max_observation_rms_px`` (misdetections) are dropped, then images above
+    ``max_frame_rms_px``; the map is re-optimised after each removal.
+    """
+    counts: dict[int, int] = {}
+    for tags in observations.values():
+        for i in tags:
+            counts[i] = counts.get(i, 0) + 1
+    dropped_tags = {i: f"seen in {c} image(s) only" for i, c in counts.items() if c < min_tag_frames}
+    obs = {n: {i: c for i, c in t.items() if i not in dropped_tags} for n, t in observations.items()}
+    rejected: dict[str, str] = {n: "no usable markers" for n, t in obs.items() if not t}
+    obs = {n: t for n, t in obs.items() if t}
+    m = build_map(obs, K, size_mm)
+    for n in obs:
+        if n not in m.cameras:
+            rejected[n] = "could not be registered to the map"
+    m, res = optimise_map(m, obs, K, loss, loss_scale_px)
+    dropped: list[tuple[str, int, float]] = []
+    bad = [(n, i, rms(r)) for (n, i), r in res.per_observation.items() if rms(r) > max_observation_rms_px]
+    if bad:
+        for n, i, e in bad:
+            dropped.append((n, i, e))
+            del obs[n][i]
+        for n in [n for n in m.cameras if not any(i in m.tags for i in obs[n])]:
+            rejected[n] = "all its markers were outliers"
+            del m.cameras[n]
+        m, res = optimise_map(m, obs, K, loss, loss_scale_px)
+    for _ in range(3):
+        worst = {n: res.frame_rms(n) for n in m.cameras}
+        too_high = [n for n, e in worst.items() if e > max_frame_rms_px]
+        if not too_high:
+            break
+        for n in too_high:
+            rejected[n] = f"reprojection RMS {worst[n]:.2f} px > {max_frame_rms_px} px"
+            del m.cameras[n]
+        if not m.cameras:
+            break
+        m, res = optimise_map(m, obs, K, loss, loss_scale_px)
+    if m.tags and m.cameras:
+        m = m.transformed(marker_frame(m))
+    return MapSolution(m, res, rejected, dropped, dropped_tags)

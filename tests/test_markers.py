@@ -1,0 +1,310 @@
+"""Stage C `markers`: detection, poses, map, marker frame, the stage and its errors.
+
+Test scans are rendered here: a square base carrying a ring of ArUco markers of known
+size is seen by pinhole cameras of known pose (:func:`limbscan.targets.render_view`,
+supersampled homography warps), optionally through lens distortion.
+"""
+
+from __future__ import annotations
+
+import shutil
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from limbscan import aruco
+from limbscan.config import MarkersConfig, PipelineConfig
+from limbscan.errors import ConfigError, StageError
+from limbscan.fileio import read_json, write_json
+from limbscan.inputs import CameraIntrinsics, MarkerSpec, ScanInfo, ScanInput
+from limbscan.runner import Stage, run_pipeline
+from limbscan.scanfolder import ScanFolder
+from limbscan.targets import look_at, marker_base, plane_texture, render_view
+
+W, H = 640, 360
+K = np.array([[560.0, 0.0, 319.5], [0.0, 560.0, 179.5], [0.0, 0.0, 1.0]])
+SIZE = 20.0
+RING_IDS = list(range(12))
+
+
+def ring(ids: list[int], radius: float = 60.0, phase: float = 0.0) -> dict[int, tuple[float, float]]:
+    ang = phase + np.arange(len(ids)) * 2 * np.pi / len(ids)
+    return {i: (radius * float(np.cos(a)), radius * float(np.sin(a))) for i, a in zip(ids, ang, strict=True)}
+
+
+def truth_corners(centres: dict[int, tuple[float, float]]) -> dict[int, np.ndarray]:
+    return {i: aruco.square_points(SIZE) + np.array([x, y, 0.0]) for i, (x, y) in centres.items()}
+
+
+def orbit(n: int, radius: float = 260.0, seed: int = 0) -> list[tuple[np.ndarray, np.ndarray]]:
+    """Cameras around the base at varying heights, looking at points near its centre."""
+    rng = np.random.default_rng(seed)
+    poses = []
+    for k in range(n):
+        a = 2 * np.pi * k / n + rng.uniform(-0.1, 0.1)
+        el = np.deg2rad(rng.uniform(30, 65))
+        C = radius * np.array([np.cos(el) * np.cos(a), np.cos(el) * np.sin(a), np.sin(el)])
+        poses.append(look_at(C, rng.uniform(-15, 15, 3) * np.array([1, 1, 0])))
+    return poses
+
+
+def distort(img: np.ndarray, Kd: np.ndarray, dist: np.ndarray) -> np.ndarray:
+    """Image of a lens with ``dist`` from an ideal pinhole image with the same K."""
+    h, w = img.shape
+    u, v = np.meshgrid(np.arange(w, dtype=np.float64), np.arange(h, dtype=np.float64))
+    pts = np.stack([u.ravel(), v.ravel()], axis=1).reshape(-1, 1, 2)
+    und = cv2.undistortPoints(pts, Kd, dist, P=Kd).reshape(h, w, 2).astype(np.float32)
+    return cv2.remap(img, und[..., 0], und[..., 1], cv2.INTER_LINEAR, borderValue=90)
+
+
+def render_frames(centres: dict[int, tuple[float, float]], poses: list[tuple[np.ndarray, np.ndarray]],
+                  dictionary: str = "DICT_4X4_50", dist: np.ndarray | None = None,
+                  seed: int = 0) -> list[np.ndarray]:
+    drawing = marker_base(dictionary, centres, SIZE, 180.0)
+    tex, A = plane_texture(drawing, 8.0)
+    rng = np.random.default_rng(seed)
+    out = []
+    for R, t in poses:
+        img = render_view(tex, A, K, R, t, W, H).astype(np.float32)
+        img = cv2.GaussianBlur(img, (0, 0), 0.5) + rng.normal(0, 1.0, img.shape)
+        img = np.clip(img, 0, 255).astype(np.uint8)
+        if dist is not None:
+            img = distort(img, K, dist)
+        out.append(img)
+    return out
+
+
+def make_scan(tmp: Path, images: list[np.ndarray], camera: CameraIntrinsics | None = None,
+              spec: MarkerSpec | None = None) -> tuple[ScanFolder, ScanInput]:
+    src = tmp / "scan"
+    (src / "photos").mkdir(parents=True)
+    for k, img in enumerate(images):
+        cv2.imwrite(str(src / "photos" / f"img_{k:03d}.png"), img)
+    cam = camera or CameraIntrinsics("PINHOLE", W, H, K[0, 0], K[1, 1], K[0, 2], K[1, 2])
+    (src / "camera.yaml").write_text("\n".join(f"{k}: {v}" for k, v in cam.to_yaml_dict().items()))
+    scan_input = ScanInput(folder=src, kind="stills", media=tuple(sorted((src / "photos").iterdir())),
+                           camera_yaml=src / "camera.yaml", camera=cam, scan_yaml=None,
+                           info=ScanInfo(markers=spec or MarkerSpec()))
+    return ScanFolder(src, tmp / "work"), scan_input
+
+
+def copy_frames(scan: ScanFolder, config: PipelineConfig, scan_input: ScanInput) -> dict[str, Any]:
+    """A minimal stand-in for stage A: the photos become frames, camera.yaml camera.json."""
+    scan.frames_dir.mkdir(parents=True)
+    for k, p in enumerate(scan_input.media):
+        shutil.copy(p, scan.frame_path(k))
+    write_json(scan.frames_camera, scan_input.camera.to_yaml_dict())
+    return {"frames": len(scan_input.media)}
+
+
+STAGES = (Stage("frames", copy_frames, ("frames",)),
+          Stage("markers", "limbscan.stages.markers:map_markers", ("markers",)))
+
+
+def run_markers(scan: ScanFolder, scan_input: ScanInput, **overrides: Any) -> None:
+    config = PipelineConfig(markers=MarkersConfig(**overrides))
+    run_pipeline(scan, config, scan_input, stages=STAGES)
+
+
+def kabsch(src: np.ndarray, dst: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Rigid (no scale) R, t minimising |R src + t - dst|."""
+    cs, cd = src.mean(0), dst.mean(0)
+    U, _, Vt = np.linalg.svd((src - cs).T @ (dst - cd))
+    D = np.diag([1, 1, np.sign(np.linalg.det(Vt.T @ U.T))])
+    R = Vt.T @ D @ U.T
+    return R, cd - R @ cs
+
+
+# ---------------------------------------------------------------------------- unit tests
+def test_unknown_dictionary_is_a_config_error() -> None:
+    with pytest.raises(ConfigError, match="DICT_4X4_51"):
+        aruco.get_dictionary("DICT_4X4_51")
+    with pytest.raises(ConfigError, match="do not exist"):
+        aruco.MarkerDetector("DICT_4X4_50", expected_ids=[3, 60])
+
+
+def test_degenerate_quads_are_rejected() -> None:
+    square = np.array([[0, 0], [30, 0], [30, 30], [0, 30]], float)
+    assert aruco.quad_problem(square, 8, 0.2) == ""
+    assert "small" in aruco.quad_problem(square / 10, 8, 0.2)
+    assert "oblique" in aruco.quad_problem(square * np.array([1, 0.1]) * 5, 8, 0.2)
+    bowtie = square[[0, 2, 1, 3]]
+    assert aruco.quad_problem(bowtie, 8, 0.2) != ""
+
+
+def test_detection_corners_are_subpixel_and_unexpected_ids_rejected() -> None:
+    centres = ring(RING_IDS)
+    poses = orbit(3, seed=3)
+    images = render_frames(centres, poses)
+    truth = truth_corners(centres)
+    det = aruco.MarkerDetector("DICT_4X4_50", expected_ids=range(10))
+    errs, plain_errs = [], []
+    params = cv2.aruco.DetectorParameters()
+    params.cornerRefinementMethod = cv2.aruco.CORNER_REFINE_SUBPIX
+    plain = cv2.aruco.ArucoDetector(det.dictionary, params)
+    for img, (R, t) in zip(images, poses, strict=True):
+        res = det.detect(img)
+        assert {r["id"] for r in res.rejected} <= {10, 11}
+        assert set(res.tags) <= set(range(10)) and len(res.tags) >= 8
+        T = aruco.pose_matrix(R, t)
+        for i, c in res.tags.items():
+            errs.append(c - aruco.project(K, T, truth[i]))
+        corners, ids, _ = plain.detectMarkers(img)
+        for c, i in zip(corners, ids.ravel(), strict=True):
+            plain_errs.append(c.reshape(4, 2) - aruco.project(K, T, truth[int(i)]))
+    # edge-line refinement removes the inward bias of OpenCV's corner refinement
+    assert aruco.rms(np.array(errs)) < 0.08
+    assert aruco.rms(np.array(errs)) < 0.5 * aruco.rms(np.array(plain_errs))
+
+
+def test_ippe_returns_both_solutions_best_first() -> None:
+    R, t = look_at(np.array([0.0, -150.0, 250.0]), np.zeros(3))
+    T = aruco.pose_matrix(R, t)
+    uv = aruco.project(K, T, aruco.square_points(SIZE))
+    cands = aruco.tag_pose_candidates(uv, K, SIZE)
+    assert len(cands) == 2
+    assert cands[0][1] <= cands[1][1]
+    assert np.allclose(cands[0][0], T, atol=1e-6)
+
+
+def test_marker_frame_definition() -> None:
+    centres = ring([4, 7, 9, 12, 20], radius=50.0, phase=0.3)
+    rng = np.random.default_rng(5)
+    G = aruco.pose_matrix(Rotation.random(random_state=rng).as_matrix(), rng.uniform(-100, 100, 3))
+    tags = {i: G @ aruco.pose_matrix(np.eye(3), [x + 5.0, y - 3.0, 0.0]) for i, (x, y) in centres.items()}
+    R, t = look_at(np.array([0.0, 0.0, 300.0]), np.zeros(3))
+    cams = {"a": aruco.pose_matrix(R, t) @ aruco.invert(G)}
+    m = aruco.MarkerMap(SIZE, tags, cams)
+    w = m.transformed(aruco.marker_frame(m))
+    C = np.stack([w.tag_centre(i) for i in centres])
+    assert np.allclose(C.mean(0), 0, atol=1e-9)
+    assert np.allclose(C[:, 2], 0, atol=1e-9)
+    lowest = w.tag_centre(4)
+    assert lowest[0] > 0 and abs(lowest[1]) < 1e-9
+    assert w.camera_centre("a")[2] > 0  # z toward the cameras
+    # the camera sat 300 mm above the plane at (0, 0) of the unshifted ring
+    assert w.camera_centre("a")[2] == pytest.approx(300.0, abs=1e-6)
+    assert np.linalg.norm(w.camera_centre("a")[:2]) == pytest.approx(np.hypot(5.0, 3.0), abs=1e-6)
+    # the lowest-id tag lies at radius 50 from the centroid of the (shifted) ring
+    assert lowest[0] == pytest.approx(50.0, abs=1e-6)
+
+
+def test_tag_groups() -> None:
+    obs = {"a": {1: np.zeros((4, 2)), 2: np.zeros((4, 2))}, "b": {2: np.zeros((4, 2)), 3: np.zeros((4, 2))},
+           "c": {7: np.zeros((4, 2)), 8: np.zeros((4, 2))}}
+    assert aruco.tag_groups(obs) == [[1, 2, 3], [7, 8]]
+
+
+# ---------------------------------------------------------------------------- the stage
+def check_accuracy(scan: ScanFolder, centres: dict[int, tuple[float, float]],
+                   poses: list[tuple[np.ndarray, np.ndarray]]) -> dict[str, float]:
+    mp = read_json(scan.marker_map)
+    cams = read_json(scan.marker_cameras)["frames"]
+    truth = truth_corners(centres)
+    ids = sorted(int(i) for i in mp["markers"])
+    est = np.concatenate([np.array(mp["markers"][str(i)]["corners_mm"]) for i in ids])
+    ref = np.concatenate([truth[i] for i in ids])
+    R, t = kabsch(est, ref)
+    aligned = est @ R.T + t
+    corner_rms = float(np.sqrt(np.mean(np.sum((aligned - ref) ** 2, axis=1))))
+    direct_rms = float(np.sqrt(np.mean(np.sum((est - ref) ** 2, axis=1))))
+    sides = np.linalg.norm(est.reshape(-1, 4, 3) - np.roll(est.reshape(-1, 4, 3), -1, axis=1), axis=2)
+    centre_err, rot_err = [], []
+    for k, (Rg, tg) in enumerate(poses):
+        name = f"frame_{k:06d}.png"
+        if name not in cams:
+            continue
+        Re, te = np.array(cams[name]["R"]), np.array(cams[name]["t"])
+        centre_err.append(np.linalg.norm(-Re.T @ te - (-Rg.T @ tg)))
+        rot_err.append(np.rad2deg(Rotation.from_matrix(Re @ Rg.T).magnitude()))
+    return {"corner_rms": corner_rms, "direct_rms": direct_rms,
+            "scale_err": abs(float(sides.mean()) / SIZE - 1),
+            "centre_med": float(np.median(centre_err)), "rot_med": float(np.median(rot_err)),
+            "n_cams": len(centre_err)}
+
+
+def test_stage_recovers_map_and_cameras(tmp_path: Path) -> None:
+    centres = ring(RING_IDS)
+    poses = orbit(14, seed=1)
+    scan, scan_input = make_scan(tmp_path, render_frames(centres, poses))
+    run_markers(scan, scan_input)
+    acc = check_accuracy(scan, centres, poses)
+    assert acc["n_cams"] == 14
+    assert acc["corner_rms"] <= 0.05
+    assert acc["direct_rms"] <= 0.1  # the marker frame itself matches the truth's definition
+    assert acc["centre_med"] <= 0.5
+    assert acc["scale_err"] <= 0.0005
+    assert acc["rot_med"] <= 0.1
+    report = read_json(scan.markers_report)
+    assert report["frames_used"] == 14 and report["tags_mapped"] == RING_IDS
+    assert report["frame_rms_px"]["max"] < 1.0
+    assert report["planarity_rms_mm"] < 0.05
+    assert abs(report["scale_consistency"]["mean_error_percent"]) < 0.2
+    assert scan.markers_plot.read_bytes()[:4] == b"\x89PNG"
+    cams = read_json(scan.marker_cameras)["frames"]
+    assert all(c["n_tags"] >= 3 for c in cams.values())
+
+
+def test_stage_undistorts_corners(tmp_path: Path) -> None:
+    centres = ring(RING_IDS)
+    poses = orbit(8, seed=2)
+    dist = np.array([-0.12, 0.05, 0.001, -0.0005, 0.0])
+    cam = CameraIntrinsics("OPENCV", W, H, K[0, 0], K[1, 1], K[0, 2], K[1, 2], *dist)
+    scan, scan_input = make_scan(tmp_path, render_frames(centres, poses, dist=dist), camera=cam)
+    run_markers(scan, scan_input)
+    acc = check_accuracy(scan, centres, poses)
+    assert acc["n_cams"] == 8
+    assert acc["corner_rms"] <= 0.08
+    assert acc["scale_err"] <= 0.001
+    assert read_json(scan.markers_report)["frame_rms_px"]["max"] < 1.0
+
+
+def test_other_dictionary_and_size_from_scan_yaml(tmp_path: Path) -> None:
+    centres = {i + 3: c for i, c in ring(list(range(8)), radius=55.0).items()}
+    poses = orbit(6, seed=4)
+    drawing_size = SIZE  # rendered at 20 mm, declared 20 mm in a 6x6 dictionary
+    images = render_frames(centres, poses, dictionary="DICT_6X6_250")
+    scan, scan_input = make_scan(tmp_path, images, spec=MarkerSpec("DICT_6X6_250", drawing_size))
+    run_markers(scan, scan_input, min_frames=4)
+    acc = check_accuracy(scan, centres, poses)
+    assert acc["corner_rms"] <= 0.08 and acc["scale_err"] <= 0.001
+
+
+# ---------------------------------------------------------------------------- errors
+def test_error_no_markers_suggests_dictionary(tmp_path: Path) -> None:
+    centres = ring(RING_IDS)
+    images = render_frames(centres, orbit(5, seed=6), dictionary="DICT_5X5_50")
+    scan, scan_input = make_scan(tmp_path, images)
+    with pytest.raises(StageError, match="no DICT_4X4_50 markers found in any of the 5 frames") as e:
+        run_markers(scan, scan_input)
+    assert "DICT_5X5" in (e.value.hint or "")
+
+
+def test_error_too_few_frames(tmp_path: Path) -> None:
+    blank = np.full((H, W), 128, np.uint8)
+    images = render_frames(ring(RING_IDS), orbit(2, seed=7)) + [blank] * 4
+    scan, scan_input = make_scan(tmp_path, images)
+    with pytest.raises(StageError, match="seen in only 2 of 6 frames, need at least 5") as e:
+        run_markers(scan, scan_input)
+    assert "min_frames" in (e.value.hint or "")
+
+
+def test_error_map_does_not_connect(tmp_path: Path) -> None:
+    a = render_frames(ring([0, 1, 2, 3, 4, 5]), orbit(3, seed=8))
+    b = render_frames(ring([10, 11, 12, 13, 14, 15]), orbit(3, seed=9))
+    scan, scan_input = make_scan(tmp_path, a + b)
+    with pytest.raises(StageError, match=r"does not connect: tag groups \[0, 1, 2, 3, 4, 5\] and "
+                                         r"\[10, 11, 12, 13, 14, 15\]"):
+        run_markers(scan, scan_input, min_frames=3)
+
+
+def test_error_intrinsics_size_mismatch(tmp_path: Path) -> None:
+    images = render_frames(ring(RING_IDS), orbit(5, seed=10))
+    cam = CameraIntrinsics("PINHOLE", 1280, 720, 1120.0, 1120.0, 639.5, 359.5)
+    scan, scan_input = make_scan(tmp_path, images, camera=cam)
+    with pytest.raises(StageError, match=r"are for 1280x720 but frame frame_000000\.png is 640x360"):
+        run_markers(scan, scan_input)
