@@ -1,0 +1,280 @@
+"""``limbscan compare`` logic: align a test mesh onto a reference and compute the
+paper's accuracy metrics inside the reference's ROI.
+
+The ROI is cut on the *reference* with :mod:`limbscan.measurement` (same definition
+as ``limbscan measure``); its cut plane and slice heights, in the reference's axial
+frame, are then applied unchanged to the registered test mesh, so volumes and
+perimeters of both are measured on identical planes."""
+
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import trimesh
+
+from limbscan import measurement
+from limbscan.errors import InputError
+from limbscan.inputs import RoiSpec
+from limbscan.validation.meshes import check_units, load_mesh
+from limbscan.validation.metrics import SurfaceComparison, surface_metrics
+from limbscan.validation.registration import Registration, identity_registration, register
+from limbscan.validation.thresholds import ACCURACY_THRESHOLDS, evaluate
+
+log = logging.getLogger(__name__)
+
+MIN_MATCHED = 0.95
+"""Below this fraction of reference ROI vertices reaching the test surface, warn."""
+
+
+@dataclass(frozen=True)
+class CompareOptions:
+    align: bool = True
+    """Register the test mesh onto the reference (FPFH + RANSAC, multi-scale ICP)."""
+    roi: RoiSpec = field(default_factory=RoiSpec)
+    """ROI applied to the reference (as in ``limbscan measure``)."""
+    axis: measurement.Axis = "base-normal"
+    """Limb axis of the reference's axial frame (see :mod:`limbscan.measurement`)."""
+    n_slices: int = 10
+    """Axial slices for the perimeter errors."""
+    max_distance_mm: float = 10.0
+    """Radial errors larger than this count as 'no test surface found'."""
+    voxel_mm: float | None = None
+    """Coarse registration voxel (default: 1/50 of the reference's diagonal)."""
+
+
+@dataclass
+class Comparison:
+    test_name: str
+    ref_name: str
+    options: CompareOptions
+    registration: Registration
+    surface: SurfaceComparison
+    ref_measurements: measurement.Measurements | None
+    test_measurements: measurement.Measurements | None
+    volume_error_pct: float | None
+    perimeter_errors_pct: list[float]
+    warnings: list[str]
+    test_aligned: trimesh.Trimesh
+    ref: trimesh.Trimesh
+    frame: np.ndarray
+    """Reference axial frame (4x4, mesh coordinates -> axial)."""
+    cut_height_mm: float
+    seconds: float = 0.0
+
+    def figures(self) -> dict[str, Any]:
+        """Every scalar figure, keyed as in the thresholds."""
+        m = self.surface.metrics.to_json()
+        per = self.perimeter_errors_pct
+        m["volume_error_pct"] = self.volume_error_pct
+        m["perimeter_error_pct"] = float(np.mean(per)) if per else None
+        m["perimeter_error_max_abs_pct"] = float(np.max(np.abs(per))) if per else None
+        m["volume_ref_ml"] = self.ref_measurements.volume_ml if self.ref_measurements else None
+        m["volume_test_ml"] = self.test_measurements.volume_ml if self.test_measurements else None
+        m["volume_difference_ml"] = (
+            m["volume_test_ml"] - m["volume_ref_ml"]
+            if m["volume_test_ml"] is not None and m["volume_ref_ml"] is not None
+            else None
+        )
+        if self.ref_measurements and self.test_measurements:
+            diffs = [
+                t.perimeter_mm - r.perimeter_mm
+                for t, r in zip(self.test_measurements.slices, self.ref_measurements.slices, strict=True)
+            ]
+            m["perimeter_difference_mm"] = float(np.mean(diffs))
+        else:
+            m["perimeter_difference_mm"] = None
+        m["icp_fitness"] = self.registration.fitness
+        m["icp_inlier_rmse_mm"] = self.registration.inlier_rmse_mm
+        return m
+
+    def checks(self) -> list[dict[str, Any]]:
+        return evaluate(self.figures(), ACCURACY_THRESHOLDS)
+
+    @property
+    def passed(self) -> bool:
+        """All measured thresholds pass and the alignment converged."""
+        return self.registration.converged and all(c["passed"] is not False for c in self.checks())
+
+    def to_json(self) -> dict[str, Any]:
+        slices = []
+        if self.ref_measurements:
+            tm = (
+                self.test_measurements.slices
+                if self.test_measurements
+                else [None] * len(self.ref_measurements.slices)
+            )
+            for i, r in enumerate(self.ref_measurements.slices):
+                t = tm[i]
+                slices.append(
+                    {
+                        "height_mm": r.height_mm,
+                        "perimeter_ref_mm": r.perimeter_mm,
+                        "perimeter_test_mm": t.perimeter_mm if t else None,
+                        "perimeter_error_pct": self.perimeter_errors_pct[i]
+                        if i < len(self.perimeter_errors_pct)
+                        else None,
+                    }
+                )
+        o = self.options
+        return {
+            "test": self.test_name,
+            "reference": self.ref_name,
+            "passed": self.passed,
+            "figures": self.figures(),
+            "checks": self.checks(),
+            "slices": slices,
+            "registration": self.registration.to_json(),
+            "roi": {
+                "length_mm": o.roi.length_mm,
+                "height_mm": o.roi.height_mm,
+                "landmark_mm": list(o.roi.landmark_mm) if o.roi.landmark_mm else None,
+                "axis": o.axis,
+                "cut_height_mm": self.cut_height_mm,
+                "frame": np.asarray(self.frame).tolist(),
+            },
+            "reference_measurements": self.ref_measurements.to_json() if self.ref_measurements else None,
+            "test_measurements": self.test_measurements.to_json() if self.test_measurements else None,
+            "options": {
+                "align": o.align,
+                "n_slices": o.n_slices,
+                "max_distance_mm": o.max_distance_mm,
+                "voxel_mm": o.voxel_mm,
+            },
+            "warnings": list(self.warnings),
+            "seconds": self.seconds,
+        }
+
+
+def _ref_roi(
+    ref: trimesh.Trimesh, options: CompareOptions, warnings: list[str]
+) -> tuple[np.ndarray, float, measurement.Measurements | None, RoiSpec]:
+    """Frame, cut height, measurements of the reference ROI, and the ROI to apply to the
+    test (the same plane, as a height in the reference's axial frame)."""
+    frame = measurement.limb_frame(ref, options.axis)
+    try:
+        cut = measurement.cut_roi_axial(ref, options.roi, options.axis, frame)
+    except InputError as exc:
+        if options.roi != RoiSpec() or "watertight" not in exc.message:
+            raise InputError(f"REF: {exc.message}", exc.hint) from exc
+        # An open reference without an ROI: surface metrics on the whole mesh only.
+        warnings.append(
+            f"reference ROI volume not measurable ({exc.message}); give --roi-length, "
+            "--roi-height or --landmark below the reference's open rim to get VErel and "
+            "perimeter errors"
+        )
+        z = trimesh.transform_points(ref.vertices, frame)[:, 2]
+        return frame, float(z.min()), None, RoiSpec()
+    ref_m = measurement.measure_cut(cut, options.n_slices, options.axis)
+    whole = cut.n_cap_faces == 0
+    test_roi = RoiSpec() if whole else RoiSpec(height_mm=cut.cut_height_mm)
+    return frame, cut.cut_height_mm, ref_m, test_roi
+
+
+def compare_meshes(
+    test: trimesh.Trimesh,
+    ref: trimesh.Trimesh,
+    options: CompareOptions | None = None,
+    test_name: str = "TEST",
+    ref_name: str = "REF",
+) -> Comparison:
+    """Align ``test`` onto ``ref`` (unless ``options.align`` is False) and compute every
+    accuracy figure of the paper inside the reference's ROI."""
+    options = options or CompareOptions()
+    t0 = time.perf_counter()
+    check_units(test, ref, test_name, ref_name)
+    warnings: list[str] = []
+    reg = register(test, ref, voxel_mm=options.voxel_mm) if options.align else identity_registration()
+    warnings.extend(reg.warnings)
+    aligned = test.copy()
+    if options.align:
+        aligned.apply_transform(reg.transform)
+
+    frame, cut_h, ref_m, test_roi = _ref_roi(ref, options, warnings)
+    tol = 1e-6 * max(float(np.ptp(ref.vertices, axis=0).max()), 1.0)
+    ref_mask = trimesh.transform_points(ref.vertices, frame)[:, 2] >= cut_h - tol
+    test_mask = trimesh.transform_points(aligned.vertices, frame)[:, 2] >= cut_h - tol
+    if not test_mask.any():
+        raise InputError(
+            f"{test_name}: no part of the (aligned) test mesh lies in the reference's ROI "
+            f"(above height {cut_h:.1f} mm)",
+            "check that both meshes show the same limb, or drop --no-align",
+        )
+    try:
+        surf = surface_metrics(aligned, ref, ref_mask, test_mask, options.max_distance_mm)
+    except ValueError as exc:
+        raise InputError(
+            f"{test_name} vs {ref_name}: {exc}",
+            "the meshes do not overlap: align them (drop --no-align) or check the files",
+        ) from exc
+    if surf.metrics.matched_fraction < MIN_MATCHED:
+        warnings.append(
+            f"only {100 * surf.metrics.matched_fraction:.1f}% of the reference ROI found the "
+            f"test surface within {options.max_distance_mm:g} mm (holes or a shorter test mesh); "
+            "the metrics cover the matched part only"
+        )
+
+    test_m: measurement.Measurements | None = None
+    v_err: float | None = None
+    per_err: list[float] = []
+    if ref_m is not None:
+        try:
+            cut_t = measurement.cut_roi_axial(aligned, test_roi, options.axis, frame)
+            whole_t = measurement.measure_cut(cut_t, 1, options.axis)
+            heights = [s.height_mm for s in ref_m.slices]
+            slices_t = measurement.slice_perimeters(aligned, heights, options.axis, frame)
+            test_m = measurement.Measurements(
+                volume_ml=whole_t.volume_ml,
+                surface_area_cm2=whole_t.surface_area_cm2,
+                roi_length_mm=whole_t.roi_length_mm,
+                slices=slices_t,
+                cut_height_mm=whole_t.cut_height_mm,
+                distal_height_mm=whole_t.distal_height_mm,
+                cap_area_cm2=whole_t.cap_area_cm2,
+                axis=options.axis,
+                frame=np.asarray(frame).tolist(),
+            )
+            v_err = 100.0 * (test_m.volume_ml - ref_m.volume_ml) / ref_m.volume_ml
+            per_err = [
+                100.0 * (t.perimeter_mm - r.perimeter_mm) / r.perimeter_mm
+                for t, r in zip(slices_t, ref_m.slices, strict=True)
+            ]
+        except InputError as exc:
+            warnings.append(f"test volume/perimeters not measurable: {exc.one_line()}")
+    comp = Comparison(
+        test_name,
+        ref_name,
+        options,
+        reg,
+        surf,
+        ref_m,
+        test_m,
+        v_err,
+        per_err,
+        warnings,
+        aligned,
+        ref,
+        frame,
+        cut_h,
+    )
+    comp.seconds = time.perf_counter() - t0
+    for w in warnings:
+        log.warning("%s", w)
+    return comp
+
+
+def compare_files(
+    test_path: Path,
+    ref_path: Path,
+    options: CompareOptions | None = None,
+    test_scale: float = 1.0,
+    ref_scale: float = 1.0,
+) -> Comparison:
+    """:func:`compare_meshes` on two mesh files."""
+    test = load_mesh(test_path, "TEST", test_scale)
+    ref = load_mesh(ref_path, "REF", ref_scale)
+    return compare_meshes(test, ref, options, str(test_path), str(ref_path))

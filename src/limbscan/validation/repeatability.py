@@ -1,0 +1,180 @@
+"""Repeatability of N repeated scans of one limb (paper 2.2.4).
+
+The medoid repeat (smallest summed distance to the others) is the reference; the
+signed radial distances from each medoid vertex to every other repeat give
+per-vertex SD, IQR and P95, and, pooled over all vertices and repeats, the global
+SD from which MDC95 = 1.96·√2·SD. Volumes and perimeters of the repeats give the
+bias (against a reference mesh, when given) and MDC in %."""
+
+from __future__ import annotations
+
+import logging
+import math
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import trimesh
+
+from limbscan.logs import progress
+from limbscan.validation.metrics import Surface, radial_errors
+from limbscan.validation.registration import Registration, identity_registration, register
+
+log = logging.getLogger(__name__)
+
+MDC_FACTOR = 1.96 * math.sqrt(2.0)
+"""MDC95 = 1.96·√2·SD (two measurements, 95 % confidence)."""
+
+
+def mdc95(sd: float) -> float:
+    """Minimal detectable change at 95 % confidence from a standard deviation."""
+    return MDC_FACTOR * sd
+
+
+@dataclass
+class SurfaceRepeatability:
+    medoid_index: int
+    summed_distance_mm: list[float]
+    """Per repeat: summed mean surface distance to the other repeats (medoid = smallest)."""
+    pooled_sd_mm: float
+    mdc_mm: float
+    per_vertex_sd_mm: np.ndarray
+    per_vertex_iqr_mm: np.ndarray
+    per_vertex_p95_mm: np.ndarray
+    """95th percentile of the absolute distance over repeats, per medoid vertex."""
+    matched_fraction: float
+    registrations: list[Registration] = field(default_factory=list)
+
+    def to_json(self) -> dict[str, Any]:
+        def stats(a: np.ndarray) -> dict[str, float]:
+            a = a[np.isfinite(a)]
+            return (
+                {
+                    "mean": float(a.mean()),
+                    "median": float(np.median(a)),
+                    "p95": float(np.percentile(a, 95)),
+                    "max": float(a.max()),
+                }
+                if len(a)
+                else {}
+            )
+
+        return {
+            "medoid_index": self.medoid_index,
+            "summed_distance_mm": self.summed_distance_mm,
+            "pooled_sd_mm": self.pooled_sd_mm,
+            "mdc_mm": self.mdc_mm,
+            "per_vertex_sd_mm": stats(self.per_vertex_sd_mm),
+            "per_vertex_iqr_mm": stats(self.per_vertex_iqr_mm),
+            "per_vertex_p95_mm": stats(self.per_vertex_p95_mm),
+            "matched_fraction": self.matched_fraction,
+            "registrations": [r.to_json() for r in self.registrations],
+        }
+
+
+def medoid(meshes: list[trimesh.Trimesh], n_points: int = 4000, seed: int = 0) -> tuple[int, list[float]]:
+    """Index of the medoid mesh and each mesh's summed distance to the others, the
+    distance between two meshes being the symmetric mean closest-point distance of
+    ``n_points`` surface samples."""
+    n = len(meshes)
+    origin = meshes[0].bounds.mean(axis=0)
+    surfaces = [Surface(m, origin) for m in meshes]
+    samples = [
+        np.asarray(trimesh.sample.sample_surface(m, n_points, seed=seed + i)[0]) for i, m in enumerate(meshes)
+    ]
+    dist = np.zeros((n, n))
+    for i in progress(range(n), "medoid"):
+        for j in range(n):
+            if i != j:
+                dist[i, j] = surfaces[j].distance(samples[i]).mean()
+    sym = 0.5 * (dist + dist.T)
+    summed = sym.sum(axis=1)
+    return int(np.argmin(summed)), [float(s) for s in summed]
+
+
+def surface_repeatability(
+    meshes: list[trimesh.Trimesh], align: bool = True, max_distance_mm: float = 10.0
+) -> tuple[SurfaceRepeatability, list[trimesh.Trimesh]]:
+    """Per-vertex and pooled repeatability of ``meshes`` (at least 3 repeats).
+
+    With ``align`` the repeats are first registered onto the first one, and again onto
+    the medoid. Returns the result and the (aligned) meshes."""
+    if len(meshes) < 3:
+        raise ValueError("repeatability needs at least 3 repeated meshes")
+    work = [m.copy() for m in meshes]
+    if align:
+        for m in progress(work[1:], "align to first repeat"):
+            m.apply_transform(register(m, work[0]).transform)
+    idx, summed = medoid(work)
+    ref = work[idx]
+    regs: list[Registration] = []
+    for i, m in enumerate(work):
+        if i == idx or not align:
+            regs.append(identity_registration())
+            continue
+        r = register(m, ref)
+        m.apply_transform(r.transform)
+        regs.append(r)
+    origin = ref.bounds.mean(axis=0)
+    pts = np.asarray(ref.vertices, dtype=np.float64)
+    nrm = np.asarray(ref.vertex_normals, dtype=np.float64)
+    cols = []
+    for i, m in enumerate(progress(work, "distances from the medoid")):
+        if i == idx:
+            continue
+        cols.append(radial_errors(pts, nrm, Surface(m, origin), max_distance_mm).signed_mm)
+    d = np.stack(cols, axis=1)  # vertices x (N-1)
+    finite = np.isfinite(d)
+    enough = finite.sum(axis=1) >= 2
+    sd = np.full(len(pts), np.nan)
+    iqr = np.full(len(pts), np.nan)
+    p95 = np.full(len(pts), np.nan)
+    if enough.any():
+        de = d[enough]
+        sd[enough] = np.nanstd(de, axis=1, ddof=1)
+        q = np.nanpercentile(de, [25, 75], axis=1)
+        iqr[enough] = q[1] - q[0]
+        p95[enough] = np.nanpercentile(np.abs(de), 95, axis=1)
+    pooled = d[finite]
+    pooled_sd = float(np.std(pooled, ddof=1)) if len(pooled) > 1 else float("nan")
+    result = SurfaceRepeatability(
+        medoid_index=idx,
+        summed_distance_mm=summed,
+        pooled_sd_mm=pooled_sd,
+        mdc_mm=mdc95(pooled_sd),
+        per_vertex_sd_mm=sd,
+        per_vertex_iqr_mm=iqr,
+        per_vertex_p95_mm=p95,
+        matched_fraction=float(finite.mean()),
+        registrations=regs,
+    )
+    return result, work
+
+
+def bias_and_mdc(values: list[float], reference: float | None) -> dict[str, float | None]:
+    """Bias and MDC95 in % of a measurement repeated N times.
+
+    With a reference value: relative errors e_i = 100·(v_i - ref)/ref, bias = mean(e),
+    MDC = 1.96·√2·SD(e). Without: bias is None and MDC = 1.96·√2·SD(v)/mean(v)·100."""
+    v = np.asarray([x for x in values if x is not None and math.isfinite(x)], dtype=np.float64)
+    if len(v) < 2:
+        return {
+            "bias_pct": None,
+            "mdc_pct": None,
+            "sd_pct": None,
+            "mean": float(v.mean()) if len(v) else None,
+        }
+    if reference:
+        e = 100.0 * (v - reference) / reference
+        sd = float(np.std(e, ddof=1))
+        return {
+            "bias_pct": float(e.mean()),
+            "mdc_pct": mdc95(sd),
+            "sd_pct": sd,
+            "mean": float(v.mean()),
+            "mean_difference": float((v - reference).mean()),
+            "min_difference": float((v - reference).min()),
+            "max_difference": float((v - reference).max()),
+        }
+    sd = float(np.std(v, ddof=1) / v.mean() * 100.0)
+    return {"bias_pct": None, "mdc_pct": mdc95(sd), "sd_pct": sd, "mean": float(v.mean())}
