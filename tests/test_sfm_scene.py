@@ -106,11 +106,11 @@ class Scene:
         d_world /= np.linalg.norm(d_world, axis=1, keepdims=True)
         centre = -R.T @ t
         origins = np.broadcast_to(centre, d_world.shape)
-        both = trimesh.util.concatenate([self.limb, self.base])
+        both: trimesh.Trimesh = trimesh.util.concatenate([self.limb, self.base])  # type: ignore[assignment]
         n_limb = len(self.limb.faces)
         locs, rays, tris = both.ray.intersects_location(origins, d_world, multiple_hits=False)
-        grey = np.full(len(d_world), 0.08)
-        obj = np.zeros(len(d_world))
+        grey: np.ndarray = np.full(len(d_world), 0.08)
+        obj: np.ndarray = np.zeros(len(d_world))
         if len(rays):
             normals = both.face_normals[tris]
             light = np.array([0.3, -0.4, 0.85])
@@ -120,8 +120,8 @@ class Scene:
             tex = np.where(seed == self.seed, texture(locs, self.seed), texture(locs, self.seed + 17))
             grey[rays] = tex * shade
             obj[rays] = 1.0
-        img = grey.reshape(h, w)
-        msk = obj.reshape(h, w)
+        img: np.ndarray = grey.reshape(h, w)
+        msk: np.ndarray = obj.reshape(h, w)
         img = cv2.resize(img, (WIDTH, HEIGHT), interpolation=cv2.INTER_AREA)
         msk = cv2.resize(msk, (WIDTH, HEIGHT), interpolation=cv2.INTER_AREA)
         return (np.clip(img * 255.0, 0, 255).astype(np.uint8),

@@ -101,11 +101,11 @@ def colmap_log(path: Path) -> Iterator[None]:
     gathered into ``path`` at the end."""
     path.parent.mkdir(parents=True, exist_ok=True)
     before = set(path.parent.glob(path.name + "*"))
-    old_also = pycolmap.logging.alsologtostderr
-    old_threshold = pycolmap.logging.stderrthreshold
+    old_also: Any = pycolmap.logging.alsologtostderr
+    old_threshold: Any = pycolmap.logging.stderrthreshold
     try:
         pycolmap.logging.alsologtostderr = False
-        pycolmap.logging.stderrthreshold = pycolmap.logging.ERROR
+        pycolmap.logging.stderrthreshold = int(pycolmap.logging.FATAL)
         pycolmap.logging.set_log_destination(pycolmap.logging.INFO, str(path))
         yield
     finally:
@@ -627,15 +627,15 @@ def ground_truth_errors(rec: pycolmap.Reconstruction, truth_centres: dict[str, n
     if limb_mesh is not None and rec.num_points3D():
         import open3d as o3d
 
-        mesh = o3d.io.read_triangle_mesh(str(limb_mesh))
+        mesh = o3d.io.read_triangle_mesh(limb_mesh)
         scene = o3d.t.geometry.RaycastingScene()
         scene.add_triangles(o3d.t.geometry.TriangleMesh.from_legacy(mesh))
         xyz = np.array([p.xyz for p in rec.points3D.values()])
         xyz = xyz[xyz[:, 2] > min_height_mm]
         if len(xyz):
-            d = scene.compute_distance(o3d.core.Tensor(xyz.astype(np.float32))).numpy()
+            d = scene.compute_distance(o3d.core.Tensor.from_numpy(xyz.astype(np.float32))).numpy()
             near = d[d < max_surface_mm]
-            out.update(limb_points=int(len(near)),
+            out.update(limb_points=len(near),
                        limb_point_distance_median_mm=(float(np.median(near)) if len(near)
                                                       else None),
                        limb_point_distance_p90_mm=(float(np.percentile(near, 90)) if len(near)

@@ -107,6 +107,12 @@ class SfmConfig:
     """A model registering fewer frames than this fraction is a failure."""
     max_alignment_residual_mm: float = 3.0
     """Median camera-centre residual allowed after Sim3 alignment to the marker frame."""
+    max_pair_angle_deg: float = 60.0
+    """poses matcher: only pair cameras whose viewing directions differ by less than this."""
+    init_pair: tuple[str, ...] = ()
+    """Two frame names to start the first mapping attempt from (empty: COLMAP chooses)."""
+    seed: int = 0
+    """Random seed of COLMAP's mapper and RANSAC (same inputs give the same model)."""
 
 
 @dataclass(frozen=True)

@@ -216,6 +216,26 @@ class ScanFolder:
     def sfm_report(self) -> Path:
         return self.stage_dir("sfm") / "report.json"
 
+    @property
+    def sfm_model_txt_dir(self) -> Path:
+        """The same model as ``sfm_model_dir``, in COLMAP's text format."""
+        return self.stage_dir("sfm") / "sparse_txt"
+
+    @property
+    def sfm_points(self) -> Path:
+        """Sparse points of the aligned model (PLY, marker frame, mm)."""
+        return self.stage_dir("sfm") / "points.ply"
+
+    @property
+    def sfm_plot(self) -> Path:
+        """Camera trajectory and sparse points in 3-D."""
+        return self.stage_dir("sfm") / "cameras.png"
+
+    @property
+    def sfm_pairs(self) -> Path:
+        """Image pairs matched by the pose-based matcher."""
+        return self.stage_dir("sfm") / "pairs.txt"
+
     # ------------------------------------------------------------------ 05_dense
     @property
     def dense_points(self) -> Path:
