@@ -178,3 +178,117 @@ def bias_and_mdc(values: list[float], reference: float | None) -> dict[str, floa
         }
     sd = float(np.std(v, ddof=1) / v.mean() * 100.0)
     return {"bias_pct": None, "mdc_pct": mdc95(sd), "sd_pct": sd, "mean": float(v.mean())}
+
+
+@dataclass
+class Repeatability:
+    """Everything ``limbscan repeatability`` reports."""
+
+    names: list[str]
+    surface: SurfaceRepeatability
+    medoid: trimesh.Trimesh
+    volumes_ml: list[float | None]
+    perimeters_mm: list[float | None]
+    """Mean perimeter over the slices, per repeat."""
+    volume: dict[str, float | None]
+    perimeter: dict[str, float | None]
+    reference_name: str | None
+    reference_volume_ml: float | None
+    reference_perimeter_mm: float | None
+    warnings: list[str]
+
+    def figures(self) -> dict[str, Any]:
+        return {
+            "pooled_sd_mm": self.surface.pooled_sd_mm,
+            "mdc_mm": self.surface.mdc_mm,
+            "volume_bias_pct": self.volume.get("bias_pct"),
+            "volume_mdc_pct": self.volume.get("mdc_pct"),
+            "perimeter_bias_pct": self.perimeter.get("bias_pct"),
+            "perimeter_mdc_pct": self.perimeter.get("mdc_pct"),
+        }
+
+    def to_json(self) -> dict[str, Any]:
+        from limbscan.validation.thresholds import REPEAT_THRESHOLDS, evaluate
+
+        return {
+            "repeats": self.names,
+            "medoid": self.names[self.surface.medoid_index],
+            "reference": self.reference_name,
+            "figures": self.figures(),
+            "checks": evaluate(self.figures(), REPEAT_THRESHOLDS),
+            "surface": self.surface.to_json(),
+            "volumes_ml": self.volumes_ml,
+            "mean_perimeters_mm": self.perimeters_mm,
+            "reference_volume_ml": self.reference_volume_ml,
+            "reference_mean_perimeter_mm": self.reference_perimeter_mm,
+            "volume": self.volume,
+            "perimeter": self.perimeter,
+            "warnings": self.warnings,
+        }
+
+
+def repeatability(
+    meshes: list[trimesh.Trimesh],
+    names: list[str],
+    reference: trimesh.Trimesh | None = None,
+    reference_name: str | None = None,
+    options: Any = None,
+) -> Repeatability:
+    """Surface repeatability (medoid, per-vertex SD/IQR/P95, pooled SD, MDC) plus volume
+    and perimeter bias/MDC of repeated scans.
+
+    ``options`` is a :class:`limbscan.validation.accuracy.CompareOptions` (ROI, axis,
+    slices, alignment). Volumes and perimeters are measured like ``limbscan compare``:
+    against ``reference`` when given (bias and MDC of the relative errors), else
+    against the medoid's ROI (MDC of the values relative to their mean, no bias)."""
+    from limbscan.errors import InputError
+    from limbscan.validation.accuracy import CompareOptions, compare_meshes
+
+    opts: CompareOptions = options or CompareOptions()
+    surf, aligned = surface_repeatability(meshes, align=opts.align, max_distance_mm=opts.max_distance_mm)
+    med = aligned[surf.medoid_index]
+    base, base_name = (reference, reference_name or "reference") if reference is not None else (med, "medoid")
+    warnings: list[str] = []
+    volumes: list[float | None] = []
+    perims: list[float | None] = []
+    ref_vol: float | None = None
+    ref_per: float | None = None
+    for name, m in progress(list(zip(names, aligned, strict=True)), "volumes and perimeters"):
+        try:
+            comp = compare_meshes(
+                m, base, opts if reference is not None else _no_align(opts), name, base_name
+            )
+        except InputError as exc:
+            warnings.append(f"{name}: not compared: {exc.one_line()}")
+            volumes.append(None)
+            perims.append(None)
+            continue
+        warnings.extend(f"{name}: {w}" for w in comp.warnings)
+        tm, rm = comp.test_measurements, comp.ref_measurements
+        volumes.append(tm.volume_ml if tm else None)
+        perims.append(float(np.mean([s.perimeter_mm for s in tm.slices])) if tm else None)
+        if rm is not None:
+            ref_vol = rm.volume_ml
+            ref_per = float(np.mean([s.perimeter_mm for s in rm.slices]))
+    have_ref = reference is not None
+    vol = bias_and_mdc([v for v in volumes if v is not None], ref_vol if have_ref else None)
+    per = bias_and_mdc([p for p in perims if p is not None], ref_per if have_ref else None)
+    return Repeatability(
+        names,
+        surf,
+        med,
+        volumes,
+        perims,
+        vol,
+        per,
+        reference_name if have_ref else None,
+        ref_vol if have_ref else None,
+        ref_per if have_ref else None,
+        warnings,
+    )
+
+
+def _no_align(opts: Any) -> Any:
+    from dataclasses import replace
+
+    return replace(opts, align=False)

@@ -68,7 +68,8 @@ def _img(png: bytes, alt: str) -> str:
 
 _CSS = """body{font-family:sans-serif;max-width:1300px;margin:1em auto;color:#222}
 table{border-collapse:collapse;margin:.5em 0}td,th{border:1px solid #bbb;padding:3px 8px;text-align:left}
-.PASS{background:#d8f5d8}.FAIL{background:#f8d0d0}.warn{background:#fff3c4;padding:.5em;border:1px solid #e0b000}
+.PASS{background:#d8f5d8}.FAIL{background:#f8d0d0}
+.warn{background:#fff3c4;padding:.5em;border:1px solid #e0b000}
 img{max-width:100%}code{font-size:90%}"""
 
 
@@ -77,7 +78,8 @@ def compare_html(comp: Comparison) -> str:
     e = html.escape
     f = comp.figures()
     rows = "".join(
-        f'<tr class="{_verdict(c["passed"])}"><td>{e(c["label"])}</td><td>{e(_fmt(c["value"]))} {e(c["unit"])}'
+        f'<tr class="{_verdict(c["passed"])}"><td>{e(c["label"])}</td>'
+        f'<td>{e(_fmt(c["value"]))} {e(c["unit"])}'
         f"</td><td>{e(c['rule'])}</td><td>{_verdict(c['passed'])}</td></tr>"
         for c in comp.checks()
     )
@@ -116,7 +118,8 @@ def compare_html(comp: Comparison) -> str:
     reg = comp.registration
     transform = "\n".join(" ".join(f"{x: .6f}" for x in row) for row in np.asarray(reg.transform))
     verdict = "PASS" if comp.passed else "FAIL"
-    return f"""<!DOCTYPE html><html><head><meta charset="utf-8"><title>limbscan compare: {e(comp.test_name)}</title>
+    return f"""<!DOCTYPE html><html><head><meta charset="utf-8">
+<title>limbscan compare: {e(comp.test_name)}</title>
 <style>{_CSS}</style></head><body>
 <h1>limbscan compare</h1>
 <p>test <code>{e(comp.test_name)}</code><br>reference <code>{e(comp.ref_name)}</code></p>
@@ -125,7 +128,8 @@ def compare_html(comp: Comparison) -> str:
 <p>ROI: cut at height {comp.cut_height_mm:.1f} mm of the reference ({e(comp.options.axis)} axis);
 {f["n_reference_points"]} reference vertices, {100 * f["matched_fraction"]:.1f}% matched.
 Volumes: test {e(_fmt(f["volume_test_ml"], 2))} mL, reference {e(_fmt(f["volume_ref_ml"], 2))} mL.</p>
-<h2>Alignment</h2><p>start: {e(reg.coarse)}; ICP fitness {reg.fitness:.3f}; inlier RMSE {reg.inlier_rmse_mm:.4f} mm
+<h2>Alignment</h2><p>start: {e(reg.coarse)}; ICP fitness {reg.fitness:.3f};
+inlier RMSE {reg.inlier_rmse_mm:.4f} mm
 (correspondences within {reg.max_distance_mm:.2f} mm)</p><pre>{e(transform)}</pre>
 {"".join(parts)}
 </body></html>
