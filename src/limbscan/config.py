@@ -39,6 +39,11 @@ class FramesConfig:
     """Length of the moving window (seconds) for the local sharpness threshold."""
     window_quantile: float = 0.5
     """A frame must be at least this quantile of sharpness within its window."""
+    window_min_ratio: float = 0.6
+    """A frame must also reach this fraction of the sharpest frame within its window."""
+    min_spacing: float = 0.34
+    """Kept video frames are at least this fraction of the slot length apart (slot =
+    video length / target_frames)."""
     score_width: int = 480
     """Width (px) of the grey image the Laplacian variance is computed on."""
     max_side: int = 0
@@ -65,6 +70,18 @@ class MasksConfig:
     """Refine the model's mask with GrabCut seeded from it."""
     use_markers: bool = True
     """Use detected ArUco markers to crop and to keep only the object on the base."""
+    max_height_mm: float = 600.0
+    """Tallest object above the marker plane: the crop is the projected prism over the
+    marker outline up to this height."""
+    footprint_margin: float = 1.0
+    """The marker outline is widened by this fraction of its radius for the crop."""
+    grabcut_size: int = 480
+    """GrabCut runs on the crop scaled so its longer side is at most this (px)."""
+    grabcut_iterations: int = 5
+    """GrabCut iterations."""
+    outlier_ratio: float = 0.5
+    """A mask whose foreground fraction differs from its neighbours' median by more than
+    this fraction is flagged in the report."""
 
 
 @dataclass(frozen=True)
@@ -147,6 +164,10 @@ class SmoothConfig:
     """Holes bounded by at most this many edges are closed."""
     base_margin_mm: float = 1.0
     """Everything below this height above the marker plane is removed."""
+    refine_edge_mm: float | None = 0.5
+    """Before smoothing, split edges longer than this (mm; midpoint subdivision, the
+    surface does not move): the Laplacian's shrinkage grows with the square of the edge
+    length. None keeps the dense mesh's tessellation."""
 
 
 @dataclass(frozen=True)

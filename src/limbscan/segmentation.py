@@ -1,0 +1,447 @@
+"""Foreground segmentation of the limb and its marker base.
+
+Three parts:
+
+* :class:`OnnxSegmenter`: any salient-object ONNX model with a ``1x3xHxW`` RGB input
+  (ImageNet mean/std on [0, 1]) and a ``1x1xHxW`` (or ``1xHxW``) output 0, such as
+  U²-Netp; the output is min-max normalised and thresholded.
+* :func:`marker_prior`: from the ArUco markers detected in a frame (each posed with
+  IPPE on its known size), the outline of the base in the image, the projected prism
+  over it up to ``max_height_mm`` (nothing of the object lies outside it) and a seed
+  column above the base centre.
+* :func:`segment_frame`: model (or GrabCut with no weights) inside the prism, the
+  connected component(s) standing on the base, holes filled.
+
+Models are looked up in :func:`models_dir` (``$LIMBSCAN_MODELS``, default
+``<repo>/models``), filled by ``scripts/fetch_models.sh``; nothing is downloaded here.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+
+from limbscan.config import MasksConfig
+from limbscan.errors import InputError, MissingToolError
+
+log = logging.getLogger(__name__)
+
+IMAGENET_MEAN = np.array([0.485, 0.456, 0.406], np.float32)
+IMAGENET_STD = np.array([0.229, 0.224, 0.225], np.float32)
+
+
+def models_dir() -> Path:
+    """Folder of the segmentation weights: ``$LIMBSCAN_MODELS`` or ``<repo>/models``."""
+    env = os.environ.get("LIMBSCAN_MODELS")
+    if env:
+        return Path(env)
+    return Path(__file__).resolve().parents[2] / "models"
+
+
+def model_path(name: str) -> Path:
+    """Resolve ``masks.model``: a name in :func:`models_dir` or a path to an .onnx file."""
+    p = Path(name).expanduser()
+    if p.suffix.lower() == ".onnx" or p.is_absolute() or len(p.parts) > 1:
+        path = p
+    else:
+        path = models_dir() / f"{name}.onnx"
+    if not path.is_file():
+        raise MissingToolError(
+            f"segmentation model {path} is missing",
+            "run scripts/fetch_models.sh (or set LIMBSCAN_MODELS to the folder holding it, "
+            "or masks.backend: grabcut to segment without weights)")
+    return path
+
+
+# --------------------------------------------------------------------------- ONNX
+
+
+class OnnxSegmenter:
+    """A salient-object ONNX model: ``probability(image_bgr) -> float32 HxW in [0, 1]``."""
+
+    def __init__(self, path: Path, input_size: int = 320, threads: int = 1) -> None:
+        import onnxruntime as ort
+
+        self.path = Path(path)
+        opts = ort.SessionOptions()
+        opts.intra_op_num_threads = max(1, threads)
+        opts.inter_op_num_threads = 1
+        opts.log_severity_level = 3
+        try:
+            self.session = ort.InferenceSession(str(self.path), sess_options=opts,
+                                                providers=["CPUExecutionProvider"])
+        except Exception as exc:  # onnxruntime raises its own untyped errors
+            raise InputError(f"segmentation model {self.path} cannot be loaded "
+                             f"({' '.join(str(exc).split())[:160]})",
+                             "use an ONNX file (opset >= 11) or re-run scripts/fetch_models.sh"
+                             ) from exc
+        inputs = self.session.get_inputs()
+        if len(inputs) != 1:
+            raise InputError(f"segmentation model {self.path} has {len(inputs)} inputs, "
+                             "expected one 1x3xHxW image",
+                             "export the model with a single image input")
+        shape = list(inputs[0].shape)
+        if len(shape) != 4 or (isinstance(shape[1], int) and shape[1] != 3):
+            raise InputError(f"segmentation model {self.path} takes input of shape {shape}, "
+                             "expected 1x3xHxW (RGB)",
+                             "export the model with an NCHW RGB input")
+        self.input_name = inputs[0].name
+        h = shape[2] if isinstance(shape[2], int) and shape[2] > 0 else input_size
+        w = shape[3] if isinstance(shape[3], int) and shape[3] > 0 else input_size
+        if (h, w) != (input_size, input_size) and isinstance(shape[2], int):
+            log.debug("model %s has a fixed %dx%d input (masks.input_size=%d ignored)",
+                      self.path.name, w, h, input_size)
+        self.size = (int(w), int(h))
+        out_shape = list(self.session.get_outputs()[0].shape)
+        if len(out_shape) not in (3, 4):
+            raise InputError(f"segmentation model {self.path} gives output 0 of shape "
+                             f"{out_shape}, expected 1x1xHxW", "use a salient-object model")
+
+    def preprocess(self, image_bgr: np.ndarray) -> np.ndarray:
+        rgb = cv2.cvtColor(cv2.resize(image_bgr, self.size, interpolation=cv2.INTER_AREA),
+                           cv2.COLOR_BGR2RGB).astype(np.float32) / 255.0
+        x = (rgb - IMAGENET_MEAN) / IMAGENET_STD
+        return np.ascontiguousarray(x.transpose(2, 0, 1)[None])
+
+    def probability(self, image_bgr: np.ndarray) -> np.ndarray:
+        """Min-max normalised output 0, resized to the image (float32 in [0, 1])."""
+        out = self.session.run(None, {self.input_name: self.preprocess(image_bgr)})[0]
+        pred = np.asarray(out, np.float32).reshape(out.shape[-2], out.shape[-1])
+        lo, hi = float(pred.min()), float(pred.max())
+        pred = (pred - lo) / (hi - lo) if hi > lo else np.zeros_like(pred)
+        h, w = image_bgr.shape[:2]
+        return cv2.resize(pred, (w, h), interpolation=cv2.INTER_LINEAR)
+
+
+# --------------------------------------------------------------------------- markers
+
+
+@dataclass
+class MarkerPrior:
+    """What the markers of one frame say about where the object is (image pixels)."""
+
+    n_markers: int
+    base: np.ndarray
+    """Convex outline of all marker corners (Nx2 int32), on the base: always object."""
+    quads: list[np.ndarray] = field(default_factory=list)
+    """Marker quads (4x2 int32)."""
+    roi: np.ndarray | None = None
+    """Convex outline of the prism over the (widened) base up to max_height_mm."""
+    column: np.ndarray | None = None
+    """Outline of a thin column above the base centre (probably the limb)."""
+
+
+def aruco_detector(dictionary: str) -> cv2.aruco.ArucoDetector:
+    if not hasattr(cv2.aruco, dictionary):
+        raise InputError(f"unknown ArUco dictionary '{dictionary}' in scan.yaml markers",
+                         "use an OpenCV name such as DICT_4X4_50")
+    d = cv2.aruco.getPredefinedDictionary(getattr(cv2.aruco, dictionary))
+    params = cv2.aruco.DetectorParameters()
+    params.cornerRefinementMethod = cv2.aruco.CORNER_REFINE_SUBPIX
+    return cv2.aruco.ArucoDetector(d, params)
+
+
+def detect_markers(detector: cv2.aruco.ArucoDetector, image_bgr: np.ndarray
+                   ) -> tuple[list[np.ndarray], list[int]]:
+    gray = cv2.cvtColor(image_bgr, cv2.COLOR_BGR2GRAY) if image_bgr.ndim == 3 else image_bgr
+    corners, ids, _ = detector.detectMarkers(gray)
+    if ids is None:
+        return [], []
+    return [c.reshape(4, 2).astype(np.float64) for c in corners], [int(i) for i in ids.ravel()]
+
+
+def marker_prior(corners: list[np.ndarray], K: np.ndarray, dist: np.ndarray, size_mm: float,
+                 max_height_mm: float, margin: float) -> MarkerPrior | None:
+    """The base outline, the object's prism and a seed column from a frame's markers."""
+    if not corners:
+        return None
+    pts = np.concatenate(corners)
+    base = cv2.convexHull(pts.astype(np.float32)).reshape(-1, 2)
+    prior = MarkerPrior(len(corners), np.round(base).astype(np.int32),
+                        [np.round(c).astype(np.int32) for c in corners])
+    half = size_mm / 2.0
+    obj = np.array([[-half, half, 0], [half, half, 0], [half, -half, 0], [-half, -half, 0]],
+                   np.float64)
+    normals, centres = [], []
+    for c in corners:
+        ok, rvec, tvec = cv2.solvePnP(obj, c, K, dist, flags=cv2.SOLVEPNP_IPPE_SQUARE)
+        if not ok:
+            continue
+        R, _ = cv2.Rodrigues(rvec)
+        n = R[:, 2]
+        t = tvec.ravel()
+        if float(n @ t) > 0:  # the marker's z must face the camera
+            n = -n
+        normals.append(n)
+        centres.append(t)
+    if not normals:
+        return prior
+    n = np.median(np.asarray(normals), axis=0)
+    n /= np.linalg.norm(n)
+    p0 = np.median(np.asarray(centres), axis=0)
+    # Back-project every marker corner onto the base plane (camera frame, mm).
+    und = cv2.undistortPoints(pts.reshape(-1, 1, 2), K, dist).reshape(-1, 2)
+    rays = np.column_stack([und, np.ones(len(und))])
+    denom = rays @ n
+    if np.any(np.abs(denom) < 1e-6):
+        return prior
+    depth = (p0 @ n) / denom
+    if np.any(depth <= 0):
+        return prior
+    P = rays * depth[:, None]
+    centre = P.mean(axis=0)
+    radial = P - centre
+    # Markers seen on one side only (a thin strip) do not say where the base's centre is:
+    # then the marker outline is still object, but there is no prism and no column.
+    spread = np.linalg.svd(radial, compute_uv=False)
+    if len(corners) < 4 or spread[1] < 0.35 * spread[0]:
+        return prior
+    foot = centre + radial * (1.0 + margin)
+    up = n if float(n @ -centre) > 0 else -n  # toward the camera side of the plane
+    top = foot + up * max_height_mm
+    prism = np.concatenate([foot, top])
+    basis = _plane_basis(up)
+    r_col = 0.05 * float(np.linalg.norm(radial, axis=1).max())
+    column = np.asarray([
+        centre + r_col * (np.cos(a) * basis[:, 0] + np.sin(a) * basis[:, 1]) + up * z
+        for a in np.linspace(0, 2 * np.pi, 8, endpoint=False)
+        for z in (2.0, 0.12 * max_height_mm)
+    ])
+    ok_prism = prism[:, 2] > 1.0
+    if not np.all(ok_prism):
+        prism = _clip_front(foot, top)
+    img_prism = _project(prism, K, dist)
+    prior.roi = np.round(cv2.convexHull(img_prism.astype(np.float32)).reshape(-1, 2)).astype(
+        np.int32)
+    if np.all(column[:, 2] > 1.0):
+        col = _project(column, K, dist)
+        prior.column = np.round(cv2.convexHull(col.astype(np.float32)).reshape(-1, 2)).astype(
+            np.int32)
+    return prior
+
+
+def _plane_basis(n: np.ndarray) -> np.ndarray:
+    a = np.array([1.0, 0.0, 0.0]) if abs(n[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
+    u = np.cross(n, a)
+    u /= np.linalg.norm(u)
+    v = np.cross(n, u)
+    return np.column_stack([u, v, n])
+
+
+def _clip_front(foot: np.ndarray, top: np.ndarray) -> np.ndarray:
+    """Points of the prism's vertical edges that lie in front of the camera."""
+    out = []
+    for a, b in zip(foot, top, strict=True):
+        for s in np.linspace(0.0, 1.0, 9):
+            q = a + (b - a) * s
+            if q[2] > 1.0:
+                out.append(q)
+    return np.asarray(out) if out else foot
+
+
+def _project(P: np.ndarray, K: np.ndarray, dist: np.ndarray) -> np.ndarray:
+    img, _ = cv2.projectPoints(P.reshape(-1, 1, 3), np.zeros(3), np.zeros(3), K, dist)
+    return np.asarray(img.reshape(-1, 2))
+
+
+# --------------------------------------------------------------------------- masks
+
+
+def fill_holes(mask: np.ndarray) -> np.ndarray:
+    """Fill the holes of a binary (0/255) mask."""
+    h, w = mask.shape
+    padded = np.zeros((h + 2, w + 2), np.uint8)
+    padded[1:-1, 1:-1] = mask
+    flood = padded.copy()
+    cv2.floodFill(flood, np.zeros((h + 4, w + 4), np.uint8), (0, 0), 255)
+    holes = cv2.bitwise_not(flood)[1:-1, 1:-1]
+    return cv2.bitwise_or(mask, holes)
+
+
+def keep_on_base(mask: np.ndarray, base_mask: np.ndarray | None) -> np.ndarray:
+    """Keep the connected components touching the base region (else the largest)."""
+    n, labels, stats, _ = cv2.connectedComponentsWithStats((mask > 0).astype(np.uint8), connectivity=8)
+    if n <= 1:
+        return mask
+    keep: list[int] = []
+    if base_mask is not None:
+        hit = np.unique(labels[(base_mask > 0) & (mask > 0)])
+        keep = [int(i) for i in hit if i != 0]
+    if not keep:
+        keep = [int(np.argmax(stats[1:, cv2.CC_STAT_AREA])) + 1]
+    return np.where(np.isin(labels, keep), 255, 0).astype(np.uint8)
+
+
+def _polygon_mask(shape: tuple[int, int], poly: np.ndarray | None) -> np.ndarray:
+    m = np.zeros(shape, np.uint8)
+    if poly is not None and len(poly) >= 3:
+        cv2.fillPoly(m, [poly.reshape(-1, 1, 2)], 255)
+    return m
+
+
+def crop_box(shape: tuple[int, int], roi: np.ndarray | None, pad: float = 0.05
+             ) -> tuple[int, int, int, int]:
+    """Bounding box ``(x0, y0, x1, y1)`` of the ROI, padded and clipped to the image."""
+    h, w = shape
+    if roi is None or len(roi) < 3:
+        return 0, 0, w, h
+    x0, y0 = roi.min(axis=0)
+    x1, y1 = roi.max(axis=0)
+    px, py = pad * (x1 - x0), pad * (y1 - y0)
+    bx0, by0 = int(max(0, np.floor(x0 - px))), int(max(0, np.floor(y0 - py)))
+    bx1, by1 = int(min(w, np.ceil(x1 + px))), int(min(h, np.ceil(y1 + py)))
+    if bx1 - bx0 < 16 or by1 - by0 < 16:
+        return 0, 0, w, h
+    return bx0, by0, bx1, by1
+
+
+@dataclass
+class FrameMask:
+    mask: np.ndarray
+    markers: int
+    flags: list[str]
+
+
+def grabcut_mask(image: np.ndarray, init: np.ndarray, size: int, iterations: int) -> np.ndarray:
+    """GrabCut on ``image`` with an initial GC_* label map, at most ``size`` px on the long side;
+    returns a 0/255 mask at the image's size."""
+    h, w = image.shape[:2]
+    s = min(1.0, size / max(h, w))
+    if s < 1.0:
+        sw, sh = max(8, round(w * s)), max(8, round(h * s))
+        small = cv2.resize(image, (sw, sh), interpolation=cv2.INTER_AREA)
+        lab = cv2.resize(init, (sw, sh), interpolation=cv2.INTER_NEAREST)
+    else:
+        small, lab = image, init.copy()
+    if not np.any((lab == cv2.GC_FGD) | (lab == cv2.GC_PR_FGD)) or \
+            not np.any((lab == cv2.GC_BGD) | (lab == cv2.GC_PR_BGD)):
+        fg = (lab == cv2.GC_FGD) | (lab == cv2.GC_PR_FGD)
+        out = np.where(fg, 255, 0).astype(np.uint8)
+    else:
+        bgd, fgd = np.zeros((1, 65), np.float64), np.zeros((1, 65), np.float64)
+        cv2.grabCut(small, lab, (0, 0, 0, 0), bgd, fgd, iterations, cv2.GC_INIT_WITH_MASK)
+        out = np.where((lab == cv2.GC_FGD) | (lab == cv2.GC_PR_FGD), 255, 0).astype(np.uint8)
+    if s < 1.0:
+        up = cv2.resize(out.astype(np.float32), (w, h), interpolation=cv2.INTER_LINEAR)
+        out = np.where(up >= 127.5, 255, 0).astype(np.uint8)
+    return out
+
+
+def _model_mask(crop: np.ndarray, model: OnnxSegmenter, threshold: float, roi: np.ndarray,
+                base: np.ndarray | None, seed: np.ndarray | None) -> np.ndarray:
+    """Model mask of a crop: a first pass over the whole crop, then a second pass on the
+    box around the object found (more model pixels on the object's outline)."""
+    ch, cw = crop.shape[:2]
+    m: np.ndarray = np.where(model.probability(crop) >= threshold, 255, 0).astype(np.uint8)
+    m = cv2.bitwise_and(m, roi)
+    m = keep_on_base(m, seed)
+    if base is not None:
+        m = cv2.bitwise_or(m, base)
+    ys, xs = np.nonzero(m)
+    if len(xs) == 0:
+        return m
+    x0, x1, y0, y1 = xs.min(), xs.max() + 1, ys.min(), ys.max() + 1
+    px, py = 0.08 * (x1 - x0) + 4, 0.08 * (y1 - y0) + 4
+    bx0, by0 = int(max(0, x0 - px)), int(max(0, y0 - py))
+    bx1, by1 = int(min(cw, x1 + px)), int(min(ch, y1 + py))
+    if (bx1 - bx0) * (by1 - by0) > 0.7 * cw * ch:
+        return m
+    sub = np.where(model.probability(crop[by0:by1, bx0:bx1]) >= threshold, 255, 0).astype(np.uint8)
+    out: np.ndarray = np.zeros_like(m)
+    out[by0:by1, bx0:bx1] = sub
+    out = cv2.bitwise_and(out, roi)
+    out = keep_on_base(out, seed)
+    if base is not None:
+        out = cv2.bitwise_or(out, base)
+    # A tight crop can change what the model finds salient (e.g. it drops the base when
+    # the base fills the crop): keep the second pass only when it agrees with the first.
+    return out if mask_iou(out, m) >= 0.9 else m
+
+
+def segment_frame(image: np.ndarray, cfg: MasksConfig, prior: MarkerPrior | None,
+                  model: OnnxSegmenter | None) -> FrameMask:
+    """Mask (0/255, image size) of the limb and its marker base in one BGR frame."""
+    h, w = image.shape[:2]
+    flags: list[str] = []
+    if prior is None:
+        flags.append("no_markers")
+    roi = prior.roi if prior is not None else None
+    base = prior.base if prior is not None else None
+    x0, y0, x1, y1 = crop_box((h, w), roi)
+    crop = image[y0:y1, x0:x1]
+    ch, cw = crop.shape[:2]
+    shift = np.array([x0, y0], np.int32)
+    roi_c = _polygon_mask((ch, cw), roi - shift) if roi is not None else np.full((ch, cw), 255,
+                                                                                  np.uint8)
+    base_c = _polygon_mask((ch, cw), base - shift) if base is not None else None
+    quads_c = np.zeros((ch, cw), np.uint8)
+    if prior is not None:
+        for q in prior.quads:
+            cv2.fillConvexPoly(quads_c, (q - shift).reshape(-1, 1, 2), 255)
+    seed_c = None
+    if base_c is not None:
+        k = max(3, int(0.03 * float(np.hypot(ch, cw))) | 1)
+        seed_c = cv2.dilate(base_c, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (k, k)))
+        if prior is not None and prior.column is not None:
+            seed_c = cv2.bitwise_or(seed_c, _polygon_mask((ch, cw), prior.column - shift))
+    if cfg.backend == "onnx":
+        if model is None:
+            raise ValueError("the onnx backend needs a model")
+        m = _model_mask(crop, model, cfg.threshold, roi_c, base_c, seed_c)
+        if cfg.refine == "grabcut":
+            init = np.full((ch, cw), cv2.GC_BGD, np.uint8)
+            init[roi_c > 0] = cv2.GC_PR_BGD
+            band = cv2.dilate(m, np.ones((15, 15), np.uint8))
+            init[(band > 0) & (roi_c > 0)] = cv2.GC_PR_BGD
+            init[m > 0] = cv2.GC_PR_FGD
+            init[cv2.erode(m, np.ones((15, 15), np.uint8)) > 0] = cv2.GC_FGD
+            init[quads_c > 0] = cv2.GC_FGD
+            init[(band == 0)] = cv2.GC_BGD
+            m = grabcut_mask(crop, init, cfg.grabcut_size, cfg.grabcut_iterations)
+    else:
+        init = np.full((ch, cw), cv2.GC_BGD, np.uint8)
+        if roi is None:
+            mx, my = cw // 5, ch // 5
+            init[my:ch - my, mx:cw - mx] = cv2.GC_PR_BGD
+            init[ch // 3:2 * ch // 3, cw // 3:2 * cw // 3] = cv2.GC_PR_FGD
+        else:
+            init[roi_c > 0] = cv2.GC_PR_BGD
+            if base_c is not None:
+                init[base_c > 0] = cv2.GC_PR_FGD
+            if prior is not None and prior.column is not None:
+                init[_polygon_mask((ch, cw), prior.column - shift) > 0] = cv2.GC_PR_FGD
+            init[quads_c > 0] = cv2.GC_FGD
+        m = grabcut_mask(crop, init, cfg.grabcut_size, cfg.grabcut_iterations)
+        m = cv2.bitwise_and(m, roi_c)
+    m = keep_on_base(m, seed_c)
+    if base_c is not None:
+        m = cv2.bitwise_or(m, base_c)
+    m = fill_holes(m)
+    full = np.zeros((h, w), np.uint8)
+    full[y0:y1, x0:x1] = m
+    if not np.any(full):
+        flags.append("empty")
+    else:
+        edge = np.concatenate([full[0], full[-1], full[:, 0], full[:, -1]])
+        if np.any(edge):
+            flags.append("touches_border")
+    return FrameMask(full, prior.n_markers if prior is not None else 0, flags)
+
+
+def mask_iou(a: np.ndarray, b: np.ndarray) -> float:
+    """Intersection over union of two binary masks (1.0 when both are empty)."""
+    a, b = a > 0, b > 0
+    union = int(np.count_nonzero(a | b))
+    return 1.0 if union == 0 else int(np.count_nonzero(a & b)) / union
+
+
+def describe_model(model: OnnxSegmenter | None) -> dict[str, Any]:
+    if model is None:
+        return {}
+    return {"model": str(model.path), "input_size": list(model.size)}
