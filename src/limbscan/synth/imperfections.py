@@ -1,0 +1,71 @@
+"""Camera imperfections applied to rendered frames: lens distortion, motion blur,
+exposure variation and sensor noise. Each is switchable and driven by a seeded RNG."""
+
+from __future__ import annotations
+
+import math
+
+import cv2
+import numpy as np
+
+from limbscan.inputs import CameraIntrinsics
+
+
+def motion_blur_kernel(length_px: float, angle_rad: float) -> np.ndarray:
+    """A normalised linear-motion kernel (an antialiased line of ``length_px``)."""
+    ss = 8
+    size = math.ceil(length_px) | 1
+    size = max(size + 2, 3)
+    big = np.zeros((size * ss, size * ss), np.float32)
+    c = (size * ss - 1) / 2.0
+    dx, dy = math.cos(angle_rad) * length_px * ss / 2, math.sin(angle_rad) * length_px * ss / 2
+    shift = 4
+    p0 = (round((c - dx) * 16), round((c - dy) * 16))
+    p1 = (round((c + dx) * 16), round((c + dy) * 16))
+    cv2.line(big, p0, p1, 1.0, ss, cv2.LINE_AA, shift)
+    k = cv2.resize(big, (size, size), interpolation=cv2.INTER_AREA)
+    s = float(k.sum())
+    return k / s if s > 0 else k
+
+
+def apply_motion_blur(img: np.ndarray, length_px: float, angle_rad: float) -> np.ndarray:
+    k = motion_blur_kernel(length_px, angle_rad)
+    return cv2.filter2D(img, -1, k, borderType=cv2.BORDER_REFLECT)
+
+
+def apply_exposure_and_noise(img: np.ndarray, gain: float, rng: np.random.Generator | None,
+                             read_sigma: float, shot_scale: float) -> np.ndarray:
+    """Scale the linear intensity by ``gain`` and add Gaussian read and shot noise (in 8-bit
+    units); returns uint8."""
+    f = img.astype(np.float32)
+    if gain != 1.0:
+        lin = (f / 255.0) ** 2.2 * gain
+        f = 255.0 * np.clip(lin, 0.0, 1.0) ** (1 / 2.2)
+    if rng is not None and (read_sigma > 0 or shot_scale > 0):
+        sigma = np.sqrt(read_sigma**2 + shot_scale * f)
+        f = f + sigma * rng.standard_normal(f.shape, dtype=np.float32)
+    return np.clip(np.rint(f), 0, 255).astype(np.uint8)
+
+
+class DistortionMap:
+    """Maps a pinhole render on a larger canvas onto the distorted image of ``camera``."""
+
+    def __init__(self, camera: CameraIntrinsics, margin_px: int = 4) -> None:
+        w, h = camera.width, camera.height
+        uu, vv = np.meshgrid(np.arange(w, dtype=np.float64), np.arange(h, dtype=np.float64))
+        pts = np.stack([uu.ravel(), vv.ravel()], axis=-1).reshape(-1, 1, 2)
+        crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 50, 1e-10)
+        xn = cv2.undistortPointsIter(  # type: ignore[attr-defined]
+            pts, camera.K, camera.dist, None, None, crit).reshape(-1, 2)
+        u = camera.fx * xn[:, 0]
+        v = camera.fy * xn[:, 1]
+        u0, v0 = float(u.min()) - margin_px, float(v.min()) - margin_px
+        self.canvas_width = math.ceil(float(u.max()) - u0 + margin_px)
+        self.canvas_height = math.ceil(float(v.max()) - v0 + margin_px)
+        self.canvas_K = np.array([[camera.fx, 0.0, -u0], [0.0, camera.fy, -v0], [0.0, 0.0, 1.0]])
+        self.map_x = (u - u0).reshape(h, w).astype(np.float32)
+        self.map_y = (v - v0).reshape(h, w).astype(np.float32)
+
+    def apply(self, canvas: np.ndarray, nearest: bool = False) -> np.ndarray:
+        interp = cv2.INTER_NEAREST if nearest else cv2.INTER_LINEAR
+        return cv2.remap(canvas, self.map_x, self.map_y, interp, borderMode=cv2.BORDER_REPLICATE)

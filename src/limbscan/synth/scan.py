@@ -1,0 +1,273 @@
+"""Render a complete synthetic scan folder with its ground truth.
+
+Output (all lengths in mm, marker frame)::
+
+    OUT/video.mp4 | OUT/photos/photo_XXXX.jpg
+    OUT/camera.yaml             intrinsics exactly as rendered (OpenCV convention)
+    OUT/scan.yaml               markers, limb type, ROI, pipeline preset
+    OUT/ground_truth/limb.ply   watertight limb surface closed by the base disc
+    OUT/ground_truth/cameras.json, markers.json, phantom.json, synth.json
+    OUT/ground_truth/masks/{object,limb}/frame_XXXXXX.png
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import shutil
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+import yaml
+
+from limbscan.errors import InputError
+from limbscan.fileio import replace_dir, write_bytes, write_image, write_json, write_text
+from limbscan.logs import progress
+from limbscan.scanfolder import frame_name
+from limbscan.synth import cameras as cm
+from limbscan.synth import imperfections as imp
+from limbscan.synth import markers_base as mb
+from limbscan.synth.encode import VideoWriter, write_jpeg
+from limbscan.synth.phantoms import Phantom, get_phantom
+from limbscan.synth.render import ID_BASE, ID_LIMB, Renderer, build_scene
+
+log = logging.getLogger(__name__)
+
+SYNTH_PRESETS = ("ci", "video", "photo", "4k")
+
+
+@dataclass(frozen=True)
+class SynthConfig:
+    """How a synthetic scan is rendered (a preset, optionally with overrides)."""
+
+    kind: Literal["video", "stills"] = "video"
+    """Video along a continuous path, or shuttered stills."""
+    width: int = 960
+    height: int = 540
+    fps: int = 30
+    """Video frame rate."""
+    duration_s: float = 7.0
+    """Length of the video path (three rings)."""
+    shots: int = 60
+    """Number of stills (stills only)."""
+    focal_equiv_mm: float = 27.9
+    """35 mm-equivalent focal length (Pixel 6a main camera)."""
+    distance_mm: float = 500.0
+    """Camera distance to the aim point (TF phantoms get 20 % more)."""
+    samples: int = 4
+    """MSAA samples."""
+    texels_per_mm: float = 8.0
+    """Limb texture resolution."""
+    distortion: tuple[float, float] | None = None
+    """Radial distortion (k1, k2); camera.yaml becomes model OPENCV."""
+    blur_fraction: float = 0.15
+    """Fraction of frames with handheld motion blur (0: none)."""
+    blur_px: tuple[float, float] = (0.006, 0.016)
+    """Blur length range as a fraction of the image width."""
+    noise_sigma: float = 1.5
+    """Sensor read noise (8-bit units, 0: none)."""
+    shot_noise: float = 0.04
+    """Shot noise variance per 8-bit intensity unit (0: none)."""
+    exposure_variation: float = 0.08
+    """Relative amplitude of the slow auto-exposure drift (0: none)."""
+    crf: int = 18
+    """x264 constant rate factor (video)."""
+    x264_preset: str = "fast"
+    jpeg_quality: int = 92
+    """JPEG quality (stills)."""
+    mask_every: int = 1
+    """Ground-truth masks for every n-th frame."""
+    encoder_threads: int = 2
+    """x264 threads (fixed, so reruns are byte-identical)."""
+    pipeline_preset: str = "ci"
+    """Pipeline preset written to scan.yaml."""
+    skin_tone: int | None = None
+    """Index into texture.SKIN_TONES (None: chosen by the seed)."""
+
+    @property
+    def n_frames(self) -> int:
+        return self.shots if self.kind == "stills" else round(self.duration_s * self.fps)
+
+
+PRESETS: dict[str, SynthConfig] = {
+    "ci": SynthConfig(),
+    "video": SynthConfig(width=1920, height=1080, duration_s=120.0, mask_every=10,
+                         pipeline_preset="video"),
+    "4k": SynthConfig(width=3840, height=2160, duration_s=120.0, mask_every=20, texels_per_mm=12.0,
+                      crf=20, pipeline_preset="video"),
+    "photo": SynthConfig(kind="stills", width=4000, height=3000, shots=60, texels_per_mm=12.0,
+                         blur_fraction=0.05, focal_equiv_mm=26.0, pipeline_preset="photo"),
+}
+
+
+def preset_config(preset: str, **overrides: Any) -> SynthConfig:
+    if preset not in PRESETS:
+        raise InputError(f"unknown synth preset '{preset}'", f"use one of {', '.join(SYNTH_PRESETS)}")
+    fields = {f.name for f in dataclasses.fields(SynthConfig)}
+    bad = sorted(set(overrides) - fields)
+    if bad:
+        raise InputError(f"unknown synth option(s) {', '.join(bad)}")
+    cfg = dataclasses.replace(PRESETS[preset], **{k: v for k, v in overrides.items() if v is not None})
+    if cfg.width < 16 or cfg.height < 16:
+        raise InputError(f"image size {cfg.width}x{cfg.height} is too small", "use at least 16x16")
+    if cfg.n_frames < 1:
+        raise InputError("the scan would have no frames", "use a positive duration or shot count")
+    if not 0.0 <= cfg.blur_fraction <= 1.0:
+        raise InputError(f"blur fraction {cfg.blur_fraction} is not in [0, 1]")
+    return cfg
+
+
+@dataclass
+class FrameRecord:
+    index: int
+    time_s: float
+    pose: cm.Pose
+    blur_px: float = 0.0
+    blur_angle_deg: float = 0.0
+    gain: float = 1.0
+
+    def to_json(self, K: np.ndarray) -> dict[str, Any]:
+        return {"index": self.index, "time_s": round(self.time_s, 6), "K": K.tolist(),
+                "R": self.pose.R.tolist(), "t": self.pose.t.tolist(), "ring": self.pose.ring,
+                "blurred": self.blur_px > 0, "blur_px": round(self.blur_px, 3),
+                "blur_angle_deg": round(self.blur_angle_deg, 2), "exposure_gain": round(self.gain, 5)}
+
+
+@dataclass
+class SynthResult:
+    out: Path
+    n_frames: int
+    seconds: float
+    seconds_per_frame: float
+    summary: dict[str, Any] = field(default_factory=dict)
+
+
+def plan_frames(cfg: SynthConfig, phantom: Phantom, seed: int) -> tuple[list[FrameRecord], float]:
+    """Poses, blur and exposure of every frame (independent of rendering)."""
+    distance = cfg.distance_mm * (1.2 if phantom.limb == "TF" else 1.0)
+    aim = 0.42 * phantom.height_mm
+    rng = np.random.default_rng([seed, 10])
+    if cfg.kind == "video":
+        poses = cm.ring_path(rng, cfg.n_frames, cfg.fps, distance, aim)
+        times = [i / cfg.fps for i in range(cfg.n_frames)]
+    else:
+        poses = cm.still_poses(rng, cfg.n_frames, distance, aim)
+        times = [4.0 * i for i in range(cfg.n_frames)]
+    exposure = cm.Jitter(np.random.default_rng([seed, 11]), 1, n_terms=4, f_lo=0.05, f_hi=0.4)
+    records = []
+    for i, (pose, ts) in enumerate(zip(poses, times, strict=True)):
+        r = np.random.default_rng([seed, 12, i])
+        rec = FrameRecord(index=i, time_s=ts, pose=pose)
+        if cfg.blur_fraction > 0 and r.random() < cfg.blur_fraction:
+            lo, hi = cfg.blur_px
+            rec.blur_px = float(r.uniform(lo, hi) * cfg.width)
+            rec.blur_angle_deg = float(r.uniform(0, 180))
+        if cfg.exposure_variation > 0:
+            g = cfg.exposure_variation * float(exposure(ts if cfg.kind == "video" else float(i))[0])
+            rec.gain = float(np.exp(g + (r.normal(0, 0.3 * cfg.exposure_variation)
+                                         if cfg.kind == "stills" else 0.0)))
+        records.append(rec)
+    return records, distance
+
+
+def scan_yaml(phantom: Phantom, cfg: SynthConfig, layout: mb.MarkerLayout, seed: int, name: str) -> str:
+    data = {
+        "markers": {"dictionary": layout.dictionary, "size_mm": float(layout.size_mm)},
+        "limb": phantom.limb,
+        "roi": {"height_mm": roi_height_mm(phantom)},
+        "preset": cfg.pipeline_preset,
+        "subject": f"synthetic {name} seed {seed}",
+        "notes": "rendered by limbscan synth; exact ground truth in ground_truth/",
+    }
+    return yaml.safe_dump(data, sort_keys=False)
+
+
+def roi_height_mm(phantom: Phantom) -> float:
+    """Cut plane of the clinical ROI above the base (the ROI runs to the distal end)."""
+    return 25.0 if phantom.limb == "TT" else 35.0
+
+
+def synthesize(phantom_name: str, out: Path, preset: str = "ci", seed: int = 0,
+               overwrite: bool = False, **overrides: Any) -> SynthResult:
+    """Render a synthetic scan into ``out`` (built in a temporary sibling, then renamed)."""
+    t0 = time.perf_counter()
+    cfg = preset_config(preset, **overrides)
+    out = Path(out)
+    if out.exists() and (not out.is_dir() or any(out.iterdir())) and not overwrite:
+        raise InputError(f"output folder {out} exists and is not empty",
+                         "give a new folder, or pass --overwrite")
+    phantom = get_phantom(phantom_name)
+    layout = mb.layout()
+    camera = cm.intrinsics(cfg.width, cfg.height, cfg.focal_equiv_mm, cfg.distortion)
+    records, distance = plan_frames(cfg, phantom, seed)
+    scene = build_scene(phantom, layout, seed, cfg.texels_per_mm, cfg.skin_tone)
+    dmap = imp.DistortionMap(camera) if camera.has_distortion else None
+    rw, rh = (dmap.canvas_width, dmap.canvas_height) if dmap else (cfg.width, cfg.height)
+    render_K = dmap.canvas_K if dmap else camera.K
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out.with_name(f".{out.name}.partial")
+    if tmp.exists():
+        shutil.rmtree(tmp)
+    gt = tmp / "ground_truth"
+    (gt / "masks" / "object").mkdir(parents=True)
+    (gt / "masks" / "limb").mkdir(parents=True)
+    renderer = Renderer(scene, rw, rh, cfg.samples)
+    t_render = time.perf_counter()
+    writer = VideoWriter(tmp / "video.mp4", cfg.width, cfg.height, cfg.fps, cfg.crf, cfg.x264_preset,
+                         cfg.encoder_threads) if cfg.kind == "video" else None
+    try:
+        for rec in progress(records, "rendering frames"):
+            pose = rec.pose
+            img = renderer.render(render_K, pose.R, pose.t)
+            if dmap:
+                img = dmap.apply(img)
+            if rec.index % cfg.mask_every == 0:
+                ids = renderer.render_ids(render_K, pose.R, pose.t)
+                if dmap:
+                    ids = dmap.apply(ids, nearest=True)
+                name = frame_name(rec.index)
+                write_image(gt / "masks" / "object" / name, np.where(ids >= ID_BASE, 255, 0).astype(np.uint8))
+                write_image(gt / "masks" / "limb" / name, np.where(ids == ID_LIMB, 255, 0).astype(np.uint8))
+            if rec.blur_px > 0:
+                img = imp.apply_motion_blur(img, rec.blur_px, np.radians(rec.blur_angle_deg))
+            noise_rng = np.random.default_rng([seed, 13, rec.index])
+            img = imp.apply_exposure_and_noise(img, rec.gain, noise_rng, cfg.noise_sigma, cfg.shot_noise)
+            if writer is not None:
+                writer.write(img)
+            else:
+                write_jpeg(tmp / "photos" / f"photo_{rec.index:04d}.jpg", img, cfg.jpeg_quality)
+        if writer is not None:
+            writer.close()
+            writer = None
+    finally:
+        if writer is not None:
+            writer.container.close()
+        renderer.release()
+    render_s = time.perf_counter() - t_render
+    # scan folder files
+    write_text(tmp / "camera.yaml", yaml.safe_dump(camera.to_yaml_dict(), sort_keys=False))
+    write_text(tmp / "scan.yaml", scan_yaml(phantom, cfg, layout, seed, phantom_name))
+    ply = phantom.mesh.export(file_type="ply", encoding="binary")
+    write_bytes(gt / "limb.ply", ply if isinstance(ply, bytes) else str(ply).encode())
+    write_json(gt / "cameras.json", {"width": cfg.width, "height": cfg.height,
+                                     "frames": [r.to_json(camera.K) for r in records]})
+    write_json(gt / "markers.json", layout.to_json())
+    info = phantom.info()
+    info["roi_height_mm"] = roi_height_mm(phantom)
+    write_json(gt / "phantom.json", info)
+    total = time.perf_counter() - t0
+    summary = {"phantom": phantom_name, "preset": preset, "seed": seed,
+               "config": dataclasses.asdict(cfg), "frames": len(records),
+               "blurred_frames": sum(r.blur_px > 0 for r in records),
+               "camera_distance_mm": distance, "render_size": [rw, rh]}
+    write_json(gt / "synth.json", summary)
+    summary = {**summary, "seconds_total": round(total, 2),
+               "seconds_per_frame": round(render_s / max(len(records), 1), 4)}
+    replace_dir(tmp, out)
+    log.info("synthetic scan %s: %d frames in %.1f s (%.3f s/frame) -> %s", phantom_name, len(records),
+             total, render_s / max(len(records), 1), out)
+    return SynthResult(out=out, n_frames=len(records), seconds=total,
+                       seconds_per_frame=render_s / max(len(records), 1), summary=summary)
