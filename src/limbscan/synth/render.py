@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import logging
 import math
+import zlib
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -129,7 +130,7 @@ def build_scene(phantom: Phantom, layout: mb.MarkerLayout, seed: int, texels_per
                 tone: int | None = None) -> Scene:
     """Limb (skin texture), printed marker plate, textured ground, clutter and a far backdrop."""
     scene = Scene()
-    rng_tone = np.random.default_rng([seed, 1])
+    rng_tone = np.random.default_rng([seed, 1, zlib.crc32(phantom.name.encode())])
     tone_idx = int(rng_tone.integers(len(tx.SKIN_TONES))) if tone is None else tone
     limb_tile = 256.0
     size = int(2 ** round(math.log2(limb_tile * texels_per_mm)))

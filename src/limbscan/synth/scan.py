@@ -12,10 +12,14 @@ Output (all lengths in mm, marker frame)::
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
+import fcntl
 import logging
 import shutil
+import tempfile
 import time
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
@@ -196,10 +200,46 @@ def synthesize(phantom_name: str, out: Path, preset: str = "ci", seed: int = 0,
     t0 = time.perf_counter()
     cfg = preset_config(preset, **overrides)
     out = Path(out)
-    if out.exists() and (not out.is_dir() or any(out.iterdir())) and not overwrite:
-        raise InputError(f"output folder {out} exists and is not empty",
-                         "give a new folder, or pass --overwrite")
     phantom = get_phantom(phantom_name)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    with _lock(out):
+        if out.exists() and (not out.is_dir() or any(out.iterdir())) and not overwrite:
+            raise InputError(f"output folder {out} exists and is not empty",
+                             "give a new folder, or pass --overwrite")
+        return _render(phantom, phantom_name, preset, cfg, out, seed, t0)
+
+
+@contextlib.contextmanager
+def _lock(out: Path) -> Iterator[None]:
+    """Serialise renders into the same folder (e.g. a shared cache) across processes."""
+    lock_path = out.with_name(f".{out.name}.lock")
+    with open(lock_path, "a+") as fh:
+        fcntl.flock(fh, fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(fh, fcntl.LOCK_UN)
+
+
+def _render(phantom: Phantom, phantom_name: str, preset: str, cfg: SynthConfig, out: Path, seed: int,
+            t0: float) -> SynthResult:
+    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", suffix=".partial", dir=out.parent))
+    try:
+        result = _render_into(tmp, phantom, phantom_name, cfg, seed, t0, preset)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    for path in [tmp, *tmp.rglob("*")]:  # readable by everyone (shared caches)
+        path.chmod(0o755 if path.is_dir() else 0o644)
+    replace_dir(tmp, out)
+    log.info("synthetic scan %s: %d frames in %.1f s (%.3f s/frame) -> %s", phantom_name, result.n_frames,
+             result.seconds, result.seconds_per_frame, out)
+    return SynthResult(out=out, n_frames=result.n_frames, seconds=result.seconds,
+                       seconds_per_frame=result.seconds_per_frame, summary=result.summary)
+
+
+def _render_into(tmp: Path, phantom: Phantom, phantom_name: str, cfg: SynthConfig, seed: int, t0: float,
+                 preset: str) -> SynthResult:
     layout = mb.layout()
     camera = cm.intrinsics(cfg.width, cfg.height, cfg.focal_equiv_mm, cfg.distortion)
     records, distance = plan_frames(cfg, phantom, seed)
@@ -207,10 +247,6 @@ def synthesize(phantom_name: str, out: Path, preset: str = "ci", seed: int = 0,
     dmap = imp.DistortionMap(camera) if camera.has_distortion else None
     rw, rh = (dmap.canvas_width, dmap.canvas_height) if dmap else (cfg.width, cfg.height)
     render_K = dmap.canvas_K if dmap else camera.K
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.with_name(f".{out.name}.partial")
-    if tmp.exists():
-        shutil.rmtree(tmp)
     gt = tmp / "ground_truth"
     (gt / "masks" / "object").mkdir(parents=True)
     (gt / "masks" / "limb").mkdir(parents=True)
@@ -266,8 +302,5 @@ def synthesize(phantom_name: str, out: Path, preset: str = "ci", seed: int = 0,
     write_json(gt / "synth.json", summary)
     summary = {**summary, "seconds_total": round(total, 2),
                "seconds_per_frame": round(render_s / max(len(records), 1), 4)}
-    replace_dir(tmp, out)
-    log.info("synthetic scan %s: %d frames in %.1f s (%.3f s/frame) -> %s", phantom_name, len(records),
-             total, render_s / max(len(records), 1), out)
-    return SynthResult(out=out, n_frames=len(records), seconds=total,
+    return SynthResult(out=tmp, n_frames=len(records), seconds=total,
                        seconds_per_frame=render_s / max(len(records), 1), summary=summary)

@@ -66,12 +66,12 @@ def skin_texture(rng: np.random.Generator, size: int, texels_per_mm: float,
     mottle = band_noise(rng, size, 2.5 * texels_per_mm, 1)[..., 0]
     fine = band_noise(rng, size, 0.6 * texels_per_mm, 1)[..., 0]
     speck = band_noise(rng, size, 0.35 * texels_per_mm, 1)[..., 0]
-    brightness = 1.0 + 0.07 * blotch[..., 0] + 0.06 * mottle + 0.045 * fine
-    redness = 0.05 * blotch[..., 1] + 0.02 * mottle
+    brightness = 1.0 + 0.08 * blotch[..., 0] + 0.06 * mottle + 0.05 * fine
+    redness = 0.04 * blotch[..., 1] + 0.015 * mottle
     img = base[None, None, :] * brightness[..., None]
-    img[..., 0] *= 1.0 + redness
-    img[..., 1] *= 1.0 - 0.5 * redness
-    img[..., 2] *= 1.0 - 0.8 * redness
+    img[..., 0] *= 1.0 + 0.5 * redness
+    img[..., 1] *= 1.0 - 0.4 * redness
+    img[..., 2] *= 1.0 - 0.6 * redness
     dots = speck > 2.6  # sparse freckle-like dots
     img[dots] *= 0.82
     return _to_u8(img)
@@ -111,7 +111,10 @@ def clutter_texture(rng: np.random.Generator, size: int, texels_per_mm: float,
 
 def random_colours(rng: np.random.Generator, n: int) -> np.ndarray:
     """``n`` sRGB colours, including occasional skin-like ones (segmentation must cope)."""
-    cols = rng.uniform(30, 230, size=(n, 3))
+    import cv2
+
+    hsv = np.stack([rng.uniform(0, 180, n), rng.uniform(30, 150, n), rng.uniform(60, 220, n)], axis=-1)
+    cols = cv2.cvtColor(hsv.astype(np.uint8)[None], cv2.COLOR_HSV2RGB)[0].astype(float)
     if rng.random() < 0.5:
         cols[0] = np.array(SKIN_TONES[int(rng.integers(len(SKIN_TONES)))], float)
     return cols
