@@ -174,17 +174,6 @@ def prepare_images(
     return pinhole
 
 
-def colmap_mask_view(masks_dir: Path, names: Sequence[str], dst: Path) -> Path:
-    """COLMAP looks a mask up as ``<image name>.png``: a folder of links named so."""
-    dst.mkdir(parents=True, exist_ok=True)
-    for name in names:
-        link = dst / f"{name}.png"
-        if link.exists() or link.is_symlink():
-            link.unlink()
-        link.symlink_to((masks_dir / name).resolve())
-    return dst
-
-
 # --------------------------------------------------------------------------- features
 
 

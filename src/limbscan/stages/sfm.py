@@ -29,6 +29,7 @@ from limbscan.errors import ConfigError, InputError, StageError
 from limbscan.fileio import write_json
 from limbscan.inputs import CameraIntrinsics, ScanInput
 from limbscan.scanfolder import ScanFolder
+from limbscan.stages.masks import export_masks_colmap
 
 log = logging.getLogger(__name__)
 
@@ -109,8 +110,8 @@ def reconstruct_sparse(scan: ScanFolder, config: PipelineConfig, scan_input: Sca
 
         t = time.perf_counter()
         with tempfile.TemporaryDirectory(dir=out, prefix=".masks_colmap") as tmp:
-            view = cs.colmap_mask_view(scan.sfm_masks_dir, names, Path(tmp))
-            cs.extract_features(database, scan.sfm_images_dir, names, view, pinhole,
+            export_masks_colmap(scan.sfm_masks_dir, Path(tmp))
+            cs.extract_features(database, scan.sfm_images_dir, names, Path(tmp), pinhole,
                                 cfg.max_image_size, cfg.max_num_features, threads)
         timings["extract_s"] = time.perf_counter() - t
 
