@@ -40,9 +40,7 @@ class Surface:
         self.origin = np.asarray(origin, dtype=np.float64)
         self.scene = o3d.t.geometry.RaycastingScene()
         verts = (np.asarray(mesh.vertices, dtype=np.float64) - self.origin).astype(np.float32)
-        self.scene.add_triangles(
-            _tensor(verts), _tensor(np.asarray(mesh.faces, dtype=np.uint32))
-        )
+        self.scene.add_triangles(_tensor(verts), _tensor(np.asarray(mesh.faces, dtype=np.uint32)))
         self.vertex_normals = np.asarray(mesh.vertex_normals, dtype=np.float64)
 
     def _local(self, points: np.ndarray) -> o3d.core.Tensor:

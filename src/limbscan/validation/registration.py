@@ -113,22 +113,25 @@ def _multi_scale_icp(
     scales: tuple[float, ...],
     distances: tuple[float, ...],
 ) -> np.ndarray:
-    treg = o3d.t.pipelines.registration
-    s = o3d.t.geometry.PointCloud.from_legacy(src)
-    d = o3d.t.geometry.PointCloud.from_legacy(dst)
-    voxels = o3d.utility.DoubleVector([voxel * f for f in scales])
-    dists = o3d.utility.DoubleVector([voxel * f for f in distances])
-    crit = [treg.ICPConvergenceCriteria(1e-7, 1e-7, 60) for _ in scales]
-    result = treg.multi_scale_icp(
-        s,
-        d,
-        voxels,
-        crit,
-        dists,
-        o3d.core.Tensor.from_numpy(np.ascontiguousarray(init, dtype=np.float64)),
-        treg.TransformationEstimationPointToPlane(),
-    )
-    return np.asarray(result.transformation.numpy(), dtype=np.float64)
+    """Point-to-plane ICP from coarse to fine: at each scale both clouds are voxel
+    down-sampled to ``voxel * scale`` and correspondences are searched within
+    ``voxel * distance``."""
+    reg = o3d.pipelines.registration
+    transform = np.asarray(init, dtype=np.float64)
+    for scale, dist in zip(scales, distances, strict=True):
+        s = src.voxel_down_sample(voxel * scale)
+        d = dst.voxel_down_sample(voxel * scale)
+        d.normalize_normals()
+        result = reg.registration_icp(
+            s,
+            d,
+            voxel * dist,
+            transform,
+            reg.TransformationEstimationPointToPlane(),
+            reg.ICPConvergenceCriteria(relative_fitness=1e-7, relative_rmse=1e-7, max_iteration=50),
+        )
+        transform = np.asarray(result.transformation, dtype=np.float64)
+    return transform
 
 
 def register(

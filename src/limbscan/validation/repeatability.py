@@ -151,6 +151,15 @@ def surface_repeatability(
     return result, work
 
 
+def errors_bias_and_mdc(errors_pct: list[float]) -> dict[str, float | None]:
+    """Bias (mean) and MDC95 = 1.96·√2·SD of per-scan relative errors in %."""
+    e = np.asarray([x for x in errors_pct if x is not None and math.isfinite(x)], dtype=np.float64)
+    if len(e) < 2:
+        return {"bias_pct": float(e.mean()) if len(e) else None, "mdc_pct": None, "sd_pct": None}
+    sd = float(np.std(e, ddof=1))
+    return {"bias_pct": float(e.mean()), "mdc_pct": mdc95(sd), "sd_pct": sd}
+
+
 def bias_and_mdc(values: list[float], reference: float | None) -> dict[str, float | None]:
     """Bias and MDC95 in % of a measurement repeated N times.
 
@@ -253,6 +262,8 @@ def repeatability(
     perims: list[float | None] = []
     ref_vol: float | None = None
     ref_per: float | None = None
+    vol_errors: list[float] = []
+    per_errors: list[float] = []
     for name, m in progress(list(zip(names, aligned, strict=True)), "volumes and perimeters"):
         try:
             comp = compare_meshes(
@@ -267,12 +278,25 @@ def repeatability(
         tm, rm = comp.test_measurements, comp.ref_measurements
         volumes.append(tm.volume_ml if tm else None)
         perims.append(float(np.mean([s.perimeter_mm for s in tm.slices])) if tm else None)
+        fig = comp.figures()
+        if fig["volume_error_pct"] is not None:
+            vol_errors.append(fig["volume_error_pct"])
+        if fig["perimeter_error_pct"] is not None:
+            per_errors.append(fig["perimeter_error_pct"])
         if rm is not None:
             ref_vol = rm.volume_ml
             ref_per = float(np.mean([s.perimeter_mm for s in rm.slices]))
     have_ref = reference is not None
-    vol = bias_and_mdc([v for v in volumes if v is not None], ref_vol if have_ref else None)
-    per = bias_and_mdc([p for p in perims if p is not None], ref_per if have_ref else None)
+    if have_ref:
+        vol = {
+            **bias_and_mdc([v for v in volumes if v is not None], ref_vol),
+            **errors_bias_and_mdc(vol_errors),
+        }
+        known = [p for p in perims if p is not None]
+        per = {"mean": float(np.mean(known)) if known else None, **errors_bias_and_mdc(per_errors)}
+    else:
+        vol = bias_and_mdc([v for v in volumes if v is not None], None)
+        per = bias_and_mdc([p for p in perims if p is not None], None)
     return Repeatability(
         names,
         surf,

@@ -79,7 +79,7 @@ def compare_html(comp: Comparison) -> str:
     f = comp.figures()
     rows = "".join(
         f'<tr class="{_verdict(c["passed"])}"><td>{e(c["label"])}</td>'
-        f'<td>{e(_fmt(c["value"]))} {e(c["unit"])}'
+        f"<td>{e(_fmt(c['value']))} {e(c['unit'])}"
         f"</td><td>{e(c['rule'])}</td><td>{_verdict(c['passed'])}</td></tr>"
         for c in comp.checks()
     )

@@ -57,7 +57,7 @@ from limbscan.logs import progress
 from limbscan.validation.accuracy import CompareOptions, compare_meshes
 from limbscan.validation.meshes import load_mesh
 from limbscan.validation.render import box_plots
-from limbscan.validation.repeatability import bias_and_mdc, surface_repeatability
+from limbscan.validation.repeatability import bias_and_mdc, errors_bias_and_mdc, surface_repeatability
 from limbscan.validation.thresholds import ACCURACY_THRESHOLDS, BIAS_LIMIT_PCT, MDC_LIMIT_PCT
 
 log = logging.getLogger(__name__)
@@ -210,7 +210,7 @@ def _csv_table(header: Sequence[str], rows: Sequence[Sequence[Any]]) -> str:
     w = csv.writer(buf, lineterminator="\n")
     w.writerow(header)
     for r in rows:
-        w.writerow(["" if v is None else (f"{v:.6g}" if isinstance(v, float) else v) for v in r])
+        w.writerow(["" if v is None else (f"{v:.10g}" if isinstance(v, float) else v) for v in r])
     return buf.getvalue()
 
 
@@ -301,12 +301,10 @@ def run_study(table: StudyTable, out: Path, options: CompareOptions, repeat_min:
             "modality": modality,
             "limb_model": model,
             "n": len(rows),
-            "volume_bias_pct": float(np.mean(vol_e)) if vol_e else None,
-            "volume_mdc_pct": 1.96 * math.sqrt(2) * float(np.std(vol_e, ddof=1)) if len(vol_e) > 1 else None,
-            "perimeter_bias_pct": float(np.mean(per_e)) if per_e else None,
-            "perimeter_mdc_pct": 1.96 * math.sqrt(2) * float(np.std(per_e, ddof=1))
-            if len(per_e) > 1
-            else None,
+            "volume_bias_pct": errors_bias_and_mdc(vol_e)["bias_pct"],
+            "volume_mdc_pct": errors_bias_and_mdc(vol_e)["mdc_pct"],
+            "perimeter_bias_pct": errors_bias_and_mdc(per_e)["bias_pct"],
+            "perimeter_mdc_pct": errors_bias_and_mdc(per_e)["mdc_pct"],
             "volume_ref_ml": rows[0]["volume_ref_ml"] if rows else None,
             "volume_mean_ml": vol.get("mean"),
         }
