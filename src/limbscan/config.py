@@ -66,7 +66,7 @@ class MasksConfig:
     """Square input size of the ONNX model."""
     threshold: float = 0.5
     """Threshold on the min-max normalised model output."""
-    refine: Literal["none", "grabcut"] = "none"
+    refine: Literal["none", "grabcut"] = "grabcut"
     """Refine the model's mask with GrabCut seeded from it."""
     use_markers: bool = True
     """Use detected ArUco markers to crop and to keep only the object on the base."""

@@ -395,15 +395,18 @@ def segment_frame(image: np.ndarray, cfg: MasksConfig, prior: MarkerPrior | None
             raise ValueError("the onnx backend needs a model")
         m = _model_mask(crop, model, cfg.threshold, roi_c, base_c, seed_c)
         if cfg.refine == "grabcut":
+            # The model keeps the limb's outline; GrabCut, seeded with the model's mask and
+            # the marker outline as object, may only add to it (the parts of the base that a
+            # salient-object model leaves out when the base fills the view).
             init = np.full((ch, cw), cv2.GC_BGD, np.uint8)
             init[roi_c > 0] = cv2.GC_PR_BGD
-            band = cv2.dilate(m, np.ones((15, 15), np.uint8))
-            init[(band > 0) & (roi_c > 0)] = cv2.GC_PR_BGD
             init[m > 0] = cv2.GC_PR_FGD
-            init[cv2.erode(m, np.ones((15, 15), np.uint8)) > 0] = cv2.GC_FGD
+            k = max(3, int(0.02 * float(np.hypot(ch, cw))) | 1)
+            init[cv2.erode(m, np.ones((k, k), np.uint8)) > 0] = cv2.GC_FGD
             init[quads_c > 0] = cv2.GC_FGD
-            init[(band == 0)] = cv2.GC_BGD
-            m = grabcut_mask(crop, init, cfg.grabcut_size, cfg.grabcut_iterations)
+            extra = grabcut_mask(crop, init, cfg.grabcut_size, cfg.grabcut_iterations)
+            extra = keep_on_base(cv2.bitwise_and(extra, roi_c), seed_c)
+            m = cv2.bitwise_or(m, extra)
     else:
         init = np.full((ch, cw), cv2.GC_BGD, np.uint8)
         if roi is None:

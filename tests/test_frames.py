@@ -1,0 +1,237 @@
+"""Stage A `frames`: selection, rotation metadata, EXIF orientation, error paths."""
+
+from __future__ import annotations
+
+import json
+import shutil
+import subprocess
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from limbscan.cli import main
+from limbscan.config import FramesConfig
+from limbscan.stages.frames import select_frames, sharpness
+from limbscan.testscene import (
+    Scene,
+    SceneRenderer,
+    camera_yaml_text,
+    motion_blur,
+    orbit,
+    scan_yaml_text,
+    write_video,
+)
+
+SCENE = Scene(width=320, height=240, focal=300.0)
+N_FRAMES = 60
+FPS = 30.0
+BLURRED = {i for i in range(N_FRAMES) if i % 4 == 1 or i % 9 == 0}
+
+
+@pytest.fixture(scope="module")
+def source_frames() -> list[np.ndarray]:
+    r = SceneRenderer(SCENE)
+    return [r.render(R, t)[0] for R, t in orbit(N_FRAMES, turns=0.25)]
+
+
+def _video_frames(frames: list[np.ndarray]) -> list[np.ndarray]:
+    return [motion_blur(f, 11, 30.0 * i) if i in BLURRED else f for i, f in enumerate(frames)]
+
+
+def _scan_folder(root: Path, camera: Scene = SCENE, config: str = "") -> Path:
+    root.mkdir(parents=True, exist_ok=True)
+    (root / "camera.yaml").write_text(camera_yaml_text(camera))
+    (root / "scan.yaml").write_text(scan_yaml_text(SCENE) + (config or ""))
+    return root
+
+
+CONFIG = "config:\n  frames:\n    target_frames: 15\n    min_frames: 5\n    score_width: 320\n"
+
+
+@pytest.fixture(scope="module")
+def video_scan(tmp_path_factory: pytest.TempPathFactory, source_frames: list[np.ndarray]) -> Path:
+    folder = _scan_folder(tmp_path_factory.mktemp("video") / "scan", config=CONFIG)
+    write_video(folder / "video.mp4", _video_frames(source_frames), FPS,
+                (SCENE.width, SCENE.height))
+    return folder
+
+
+def _run(folder: Path, work: Path, *extra: str) -> int:
+    return main(["run", str(folder), "--work", str(work), "--to", "frames", *extra])
+
+
+def _psnr(a: np.ndarray, b: np.ndarray) -> float:
+    return float(cv2.PSNR(a, b))
+
+
+def test_select_frames_rejects_blurred_and_spreads() -> None:
+    rng = np.random.default_rng(0)
+    n = 300
+    scores = 100 + 10 * rng.random(n)
+    blurred = rng.random(n) < 0.3
+    scores[blurred] = 15 + 5 * rng.random(int(blurred.sum()))
+    cfg = FramesConfig(target_frames=20, window_s=1.0)
+    kept, thr, reasons = select_frames(scores, 30.0, cfg)
+    assert np.all(thr[blurred] > scores[blurred])
+    assert 15 <= len(kept) <= 20
+    assert not any(blurred[i] for i in kept)
+    gaps = np.diff(kept)
+    assert gaps.min() >= cfg.min_spacing * n / 20 - 1e-9
+    assert all(reasons[i] == "selected" for i in kept)
+    assert all(reasons[i] == "below the local sharpness threshold" for i in np.nonzero(blurred)[0])
+
+
+def test_sharpness_orders_blur(source_frames: list[np.ndarray]) -> None:
+    g = cv2.cvtColor(source_frames[0], cv2.COLOR_BGR2GRAY)
+    assert sharpness(g) > 2 * sharpness(cv2.GaussianBlur(g, (0, 0), 2.0))
+
+
+def test_video_selection_end_to_end(video_scan: Path, tmp_path: Path,
+                                    source_frames: list[np.ndarray]) -> None:
+    work = tmp_path / "work"
+    assert _run(video_scan, work) == 0
+    frames_dir = work / "01_frames"
+    report = json.loads((frames_dir / "report.json").read_text())
+    kept = report["selected_indices"]
+    assert report["decoded"] == N_FRAMES
+    assert 5 <= len(kept) <= 15
+    files = sorted(p.name for p in (frames_dir / "images").glob("*.png"))
+    assert files == [f"frame_{i:06d}.png" for i in kept]
+    # No blurred frame is kept when a sharp frame lies within its window (here: always).
+    assert not set(kept) & BLURRED, f"blurred frames kept: {sorted(set(kept) & BLURRED)}"
+    # Frames are the source frames (upright, full size) keyed by source index.
+    img = cv2.imread(str(frames_dir / "images" / files[0]))
+    assert img.shape == (SCENE.height, SCENE.width, 3)
+    assert _psnr(img, source_frames[kept[0]]) > 28
+    cam = json.loads((frames_dir / "camera.json").read_text())
+    assert (cam["width"], cam["height"]) == (SCENE.width, SCENE.height)
+    assert cam["fx"] == pytest.approx(SCENE.focal)
+    assert (frames_dir / "sharpness.png").stat().st_size > 1000
+    reasons = {f["reason"] for f in report["frames"]}
+    assert "below the local sharpness threshold" in reasons
+
+
+def test_max_side_scales_frames_and_intrinsics(video_scan: Path, tmp_path: Path) -> None:
+    cfg = tmp_path / "c.yaml"
+    cfg.write_text("frames:\n  max_side: 160\n")
+    work = tmp_path / "work"
+    assert _run(video_scan, work, "--config", str(cfg)) == 0
+    cam = json.loads((work / "01_frames" / "camera.json").read_text())
+    assert (cam["width"], cam["height"]) == (160, 120)
+    assert cam["fx"] == pytest.approx(SCENE.focal / 2)
+    assert cam["cx"] == pytest.approx((SCENE.K[0, 2] + 0.5) / 2 - 0.5)
+    img = cv2.imread(str(next((work / "01_frames" / "images").glob("*.png"))))
+    assert img.shape[:2] == (120, 160)
+
+
+def test_rotated_video_is_upright(tmp_path: Path, source_frames: list[np.ndarray]) -> None:
+    upright = Scene(width=SCENE.height, height=SCENE.width, focal=SCENE.focal)
+    folder = _scan_folder(tmp_path / "rot", camera=upright, config=CONFIG)
+    plain = tmp_path / "plain.mp4"
+    write_video(plain, source_frames[:30], FPS, (SCENE.width, SCENE.height))
+    # ffmpeg writes 'rotate=90' as a display matrix turning the frames 90 degrees
+    # counter-clockwise (ffprobe: rotation 90), which ffmpeg applies when decoding.
+    subprocess.run(["ffmpeg", "-v", "error", "-y", "-i", str(plain), "-c", "copy",
+                    "-metadata:s:v", "rotate=90", str(folder / "video.mp4")], check=True)
+    work = tmp_path / "work"
+    assert _run(folder, work) == 0
+    report = json.loads((work / "01_frames" / "report.json").read_text())
+    assert report["rotation_deg"] == 90
+    assert report["upright_size"] == [SCENE.height, SCENE.width]
+    i = report["selected_indices"][0]
+    img = cv2.imread(str(work / "01_frames" / "images" / f"frame_{i:06d}.png"))
+    assert img.shape == (SCENE.width, SCENE.height, 3)
+    cw = cv2.rotate(source_frames[i], cv2.ROTATE_90_CLOCKWISE)
+    ccw = cv2.rotate(source_frames[i], cv2.ROTATE_90_COUNTERCLOCKWISE)
+    assert _psnr(img, ccw) > 28 > _psnr(img, cw)
+
+
+def test_rotated_video_with_sensor_camera_is_an_error(tmp_path: Path, video_scan: Path,
+                                                      capsys: pytest.CaptureFixture[str]) -> None:
+    folder = _scan_folder(tmp_path / "rot", config=CONFIG)  # camera.yaml 320x240
+    subprocess.run(["ffmpeg", "-v", "error", "-y", "-i", str(video_scan / "video.mp4"), "-c",
+                    "copy", "-metadata:s:v", "rotate=90", str(folder / "video.mp4")], check=True)
+    assert _run(folder, tmp_path / "work") != 0
+    err = capsys.readouterr().err
+    assert "camera.yaml" in err and "240x320" in err and "fix:" in err
+
+
+def test_stills_exif_orientation_and_blur(tmp_path: Path, source_frames: list[np.ndarray],
+                                          caplog: pytest.LogCaptureFixture) -> None:
+    from PIL import Image
+
+    upright = Scene(width=SCENE.height, height=SCENE.width, focal=SCENE.focal)
+    folder = _scan_folder(tmp_path / "stills", camera=upright,
+                          config="config:\n  frames:\n    min_frames: 3\n")
+    photos = folder / "photos"
+    photos.mkdir()
+    for k in range(6):
+        src = source_frames[k * 5]
+        if k == 2:
+            src = cv2.GaussianBlur(src, (0, 0), 3.0)
+        pil = Image.fromarray(cv2.cvtColor(src, cv2.COLOR_BGR2RGB))
+        exif = Image.Exif()
+        exif[0x0112] = 6  # stored landscape, to be shown rotated 90 degrees clockwise
+        pil.save(photos / f"IMG_{k:04d}.jpg", quality=95, exif=exif)
+    work = tmp_path / "work"
+    assert _run(folder, work) == 0
+    report = json.loads((work / "01_frames" / "report.json").read_text())
+    assert report["rejected"] == ["IMG_0002.jpg"]
+    assert report["selected_indices"] == [0, 1, 3, 4, 5]
+    img = cv2.imread(str(work / "01_frames" / "images" / "frame_000001.png"))
+    assert img.shape == (SCENE.width, SCENE.height, 3)
+    assert _psnr(img, cv2.rotate(source_frames[5], cv2.ROTATE_90_CLOCKWISE)) > 26
+    assert any("IMG_0002.jpg" in r.getMessage() for r in caplog.records)
+
+
+# --------------------------------------------------------------------------- error paths
+
+
+def _expect_error(folder: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str],
+                  *needles: str) -> str:
+    code = _run(folder, tmp_path / "work")
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code != 0
+    line = err[-1]
+    assert line.startswith("limbscan: error:") and "fix:" in line, line
+    for n in needles:
+        assert n in line, line
+    return line
+
+
+def test_zero_length_video(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    folder = _scan_folder(tmp_path / "s")
+    (folder / "video.mp4").write_bytes(b"")
+    _expect_error(folder, tmp_path, capsys, "video.mp4", "empty")
+
+
+def test_unreadable_video(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    folder = _scan_folder(tmp_path / "s")
+    (folder / "video.mp4").write_bytes(np.random.default_rng(1).bytes(4096))
+    _expect_error(folder, tmp_path, capsys, "video.mp4", "cannot be read")
+
+
+def test_no_frames_decoded(tmp_path: Path, capsys: pytest.CaptureFixture[str],
+                           source_frames: list[np.ndarray]) -> None:
+    folder = _scan_folder(tmp_path / "s")
+    full = tmp_path / "full.mp4"
+    write_video(full, source_frames[:10], FPS, (SCENE.width, SCENE.height),
+                extra=["-movflags", "+faststart"])
+    data = full.read_bytes()
+    moov = data.find(b"moov")
+    mdat = data.find(b"mdat")
+    assert 0 < moov < mdat
+    # Header intact, media data cut off: the container says 10 frames, none decodes.
+    (folder / "video.mp4").write_bytes(data[:mdat + 64])
+    _expect_error(folder, tmp_path, capsys, "video.mp4", "no frames")
+
+
+def test_fewer_sharp_frames_than_min(video_scan: Path, tmp_path: Path,
+                                     capsys: pytest.CaptureFixture[str]) -> None:
+    folder = tmp_path / "s"
+    shutil.copytree(video_scan, folder)
+    (folder / "scan.yaml").write_text(scan_yaml_text(SCENE) +
+                                      "config:\n  frames:\n    min_frames: 40\n")
+    _expect_error(folder, tmp_path, capsys, "video.mp4", "min_frames=40")
