@@ -244,10 +244,25 @@ def limb_frame(mesh: trimesh.Trimesh, axis: Axis = "base-normal") -> np.ndarray:
     return T
 
 
+def _edge_keys(mesh: trimesh.Trimesh) -> tuple[np.ndarray, np.ndarray]:
+    """Directed face edges (3F, 2) and an int64 key per undirected edge."""
+    f = np.asarray(mesh.faces, dtype=np.int64)
+    directed = np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]])
+    n = np.int64(max(len(mesh.vertices), 1))
+    keys = directed.min(1) * n + directed.max(1)
+    return directed, keys
+
+
+def _edge_use(mesh: trimesh.Trimesh) -> tuple[np.ndarray, np.ndarray]:
+    """Directed face edges and how many faces use each one's undirected edge."""
+    directed, keys = _edge_keys(mesh)
+    _, inv, counts = np.unique(keys, return_inverse=True, return_counts=True)
+    return directed, counts[inv.ravel()]
+
+
 def _boundary_vertices(mesh: trimesh.Trimesh) -> np.ndarray:
-    edges = mesh.edges_sorted
-    unique, counts = np.unique(edges, axis=0, return_counts=True)
-    return np.unique(unique[counts == 1])
+    directed, use = _edge_use(mesh)
+    return np.unique(directed[use == 1])
 
 
 def _to_frame(mesh: trimesh.Trimesh, T: np.ndarray) -> trimesh.Trimesh:
@@ -268,14 +283,31 @@ class _Section:
     open_chains: int
 
 
-def _plane_offset(z: np.ndarray, height: float, scale: float) -> float:
-    """A plane height that hits no vertex (shifted by a negligible amount if needed)."""
+def _plane_offset(z: np.ndarray, height: float, scale: float, clearance: float = 0.0
+                  ) -> float:
+    """A plane height at or just beside ``height`` that hits no vertex.
+
+    With ``clearance``, the plane is moved up by at most ``2 * clearance`` to the
+    candidate height farthest from any vertex (at least ``clearance`` if possible)."""
     eps = max(scale, 1.0) * 1e-9
+    if clearance > eps:
+        best_h, best_d = height, -1.0
+        for k in range(17):
+            h = height + k * clearance / 8.0
+            d = float(np.min(np.abs(z - h)))
+            if d >= clearance:
+                return h
+            if d > best_d:
+                best_h, best_d = h, d
+        if best_d > eps:
+            return best_h
+    # nudge toward the middle of the mesh, so a plane at an end still cuts it
+    sign = 1.0 if height <= 0.5 * (float(z.min()) + float(z.max())) else -1.0
     h = height
     for _ in range(8):
         if not np.any(np.abs(z - h) < eps):
             return h
-        h += 3.7 * eps
+        h += sign * 3.7 * eps
     return h
 
 
@@ -409,14 +441,40 @@ def _section_figures(section: _Section) -> tuple[float, float, float, float]:
 
 
 # ---------------------------------------------------------------------------- clipping
-def _clip_above(mesh: trimesh.Trimesh, height: float, require_closed: bool = True
-                ) -> tuple[trimesh.Trimesh, int]:
+def _cap_faces(loops: list[np.ndarray], ids: list[np.ndarray]) -> np.ndarray:
+    """Planar cap triangles over closed loops (points (k, 3), vertex ids (k,)) given in
+    the direction of the boundary half-edges they close.
+
+    Triangulated by manifold3d's robust polygon triangulation (outer loops and holes by
+    winding, on the loops' own points, no new vertices); every triangle runs the
+    boundary edges the other way, so the result is watertight."""
+    import manifold3d
+
+    if not loops:
+        return np.zeros((0, 3), np.int64)
+    areas = [_signed_area(lp) for lp in loops]
+    outer_sign = np.sign(areas[int(np.argmax(np.abs(areas)))])
+    if outer_sign > 0:  # outer loops CCW already: triangles follow the loops, flip them
+        polys = [np.ascontiguousarray(lp[:, :2], dtype=np.float64) for lp in loops]
+        order = [np.asarray(i) for i in ids]
+    else:  # reverse the loops for the triangulator: triangles then oppose the half-edges
+        polys = [np.ascontiguousarray(lp[::-1, :2], dtype=np.float64) for lp in loops]
+        order = [np.asarray(i)[::-1] for i in ids]
+    tri = np.asarray(manifold3d.triangulate(polys), dtype=np.int64).reshape(-1, 3)
+    flat = np.concatenate(order)
+    faces = flat[tri]
+    if outer_sign > 0:
+        faces = faces[:, ::-1]
+    return faces
+
+
+def _clip_above(mesh: trimesh.Trimesh, height: float, require_closed: bool = True,
+                cap: bool = True) -> tuple[trimesh.Trimesh, int]:
     """The part of ``mesh`` (axial frame) above z = height, capped with a planar
     polygon triangulated on the section's own points. Returns (mesh, cap face count).
 
     Open section chains (a hole reaching the plane) are an error, or left open when
-    ``require_closed`` is False."""
-    import mapbox_earcut
+    ``require_closed`` is False. ``cap=False`` leaves the cut open."""
 
     section = _section(mesh, height)
     if section.open_chains and require_closed:
@@ -450,27 +508,8 @@ def _clip_above(mesh: trimesh.Trimesh, height: float, require_closed: bool = Tru
     tri2b = np.stack([p_ou[two], w[two], p_ow[two]], axis=1)
     faces = np.concatenate([keep, tri1, tri2a, tri2b]).astype(np.int64)
     vertices = np.concatenate([V, new_pts])
-    # cap: triangulate each outer loop with its holes on the loops' own points
-    cap: list[np.ndarray] = []
-    if section.loops:
-        for outer, holes in _nest(section.loops):
-            rings = [outer, *holes]
-            pts2 = np.concatenate([section.loops[r][:, :2] for r in rings])
-            ids = np.concatenate([new_index(section.keys[r]) for r in rings])
-            ends = np.cumsum([len(section.loops[r]) for r in rings]).astype(np.uint32)
-            tri = np.asarray(mapbox_earcut.triangulate_float64(pts2, ends),
-                             dtype=np.int64).reshape(-1, 3)
-            if len(tri) == 0:
-                continue
-            # the cap runs along the boundary half-edges reversed: opposite orientation
-            want = -np.sign(_signed_area(section.loops[outer]))
-            a2, b2, c2 = pts2[tri[:, 0]], pts2[tri[:, 1]], pts2[tri[:, 2]]
-            cross = (b2[:, 0] - a2[:, 0]) * (c2[:, 1] - a2[:, 1]) - \
-                (b2[:, 1] - a2[:, 1]) * (c2[:, 0] - a2[:, 0])
-            flip = np.sign(cross) != want
-            tri[flip] = tri[flip][:, ::-1]
-            cap.append(ids[tri])
-    cap_faces = np.concatenate(cap) if cap else np.zeros((0, 3), np.int64)
+    cap_faces = _cap_faces(section.loops, [new_index(k) for k in section.keys]) \
+        if cap else np.zeros((0, 3), np.int64)
     out = trimesh.Trimesh(vertices=vertices, faces=np.concatenate([faces, cap_faces]),
                           process=False)
     used = np.zeros(len(vertices), bool)
@@ -520,8 +559,8 @@ def _cut_height(mesh_ax: trimesh.Trimesh, roi: RoiSpec, T: np.ndarray, axis: str
 
 def _check_closed(mesh: trimesh.Trimesh, what: str) -> None:
     if not mesh.is_watertight:
-        edges = mesh.edges_sorted
-        _, counts = np.unique(edges, axis=0, return_counts=True)
+        _, keys = _edge_keys(mesh)
+        _, counts = np.unique(keys, return_counts=True)
         n_open = int((counts == 1).sum())
         n_multi = int((counts > 2).sum())
         detail = f"{n_open} open edge(s)" + (f", {n_multi} non-manifold edge(s)"
@@ -648,8 +687,8 @@ def measure_cut(cut: RoiCut, n_slices: int = 10, axis: str = "base-normal") -> M
     )
 
 
-def close_below(mesh: trimesh.Trimesh, height_mm: float, require_closed: bool = False
-                ) -> tuple[trimesh.Trimesh, int]:
+def close_below(mesh: trimesh.Trimesh, height_mm: float, require_closed: bool = False,
+                cap: bool = True) -> tuple[trimesh.Trimesh, int]:
     """Remove everything of ``mesh`` (marker frame) below ``z = height_mm`` and close the
     cut's closed section loops with planar caps (used by stage smooth to drop the base
     plate). Returns (mesh, number of cap faces)."""
@@ -660,5 +699,165 @@ def close_below(mesh: trimesh.Trimesh, height_mm: float, require_closed: bool = 
     if float(z.min()) >= height_mm:
         return mesh.copy(), 0
     scale = float(np.ptp(mesh.vertices, axis=0).max())
-    h = _plane_offset(z, height_mm, scale)
-    return _clip_above(mesh, h, require_closed)
+    # keep the cut a quarter edge away from vertices: no sliver triangles at the rim
+    edge = float(np.median(mesh.edges_unique_length))
+    h = _plane_offset(z, height_mm, scale, clearance=0.25 * edge)
+    return _clip_above(mesh, h, require_closed, cap)
+
+
+def boundary_loops(mesh: trimesh.Trimesh) -> tuple[list[np.ndarray], int]:
+    """Closed loops of boundary half-edges (vertex ids, in the faces' direction) and the
+    number of open (non-manifold) chains."""
+    directed, use = _edge_use(mesh)
+    half = directed[use == 1]
+    nxt: dict[int, int] = {}
+    bad = 0
+    for a, b in half.tolist():
+        if a in nxt:
+            bad += 1
+        nxt[a] = b
+    loops: list[np.ndarray] = []
+    seen: set[int] = set()
+    for s0 in list(nxt):
+        if s0 in seen:
+            continue
+        chain = [s0]
+        seen.add(s0)
+        cur = s0
+        closed = False
+        while cur in nxt:
+            cur = nxt[cur]
+            if cur == s0:
+                closed = True
+                break
+            if cur in seen:
+                break
+            seen.add(cur)
+            chain.append(cur)
+        if closed:
+            loops.append(np.array(chain, dtype=np.int64))
+        else:
+            bad += 1
+    return loops, bad
+
+
+def cap_planar_holes(mesh: trimesh.Trimesh, height_mm: float, tol_mm: float
+                     ) -> tuple[trimesh.Trimesh, int]:
+    """Close every boundary loop lying in the plane z = height_mm (within ``tol_mm``)
+    with a planar cap on its own vertices. Returns (mesh, number of cap faces)."""
+    loops, _ = boundary_loops(mesh)
+    z = mesh.vertices[:, 2]
+    flat = [lp for lp in loops if len(lp) >= 3 and np.all(np.abs(z[lp] - height_mm) <= tol_mm)]
+    if not flat:
+        return mesh.copy(), 0
+    faces = _cap_faces([mesh.vertices[lp] for lp in flat], flat)
+    out = trimesh.Trimesh(mesh.vertices.copy(), np.concatenate([mesh.faces, faces]),
+                          process=False)
+    return out, len(faces)
+
+
+# ---------------------------------------------------------------------------- figure
+def _view(points: np.ndarray, azimuth_deg: float, elevation_deg: float) -> np.ndarray:
+    """Orthographic view: (u right, v up, depth toward the viewer)."""
+    a, e = math.radians(azimuth_deg), math.radians(elevation_deg)
+    right = np.array([-math.sin(a), math.cos(a), 0.0])
+    toward = np.array([math.cos(a) * math.cos(e), math.sin(a) * math.cos(e), math.sin(e)])
+    up = np.cross(toward, right)
+    return np.stack([points @ right, points @ up, points @ toward], axis=-1)
+
+
+def section_loops(mesh_ax: trimesh.Trimesh, height_mm: float) -> list[np.ndarray]:
+    """Closed section loops (k, 3) of an axial-frame mesh at a height (for drawing)."""
+    scale = float(np.ptp(mesh_ax.vertices, axis=0).max())
+    return _section(mesh_ax, _plane_offset(mesh_ax.vertices[:, 2], height_mm, scale)).loops
+
+
+def plot_measurements(mesh_ax: trimesh.Trimesh, m: Measurements, path: Path,
+                      title: str = "", max_faces: int = 40000) -> None:
+    """A PNG: the limb (axial frame) with the slice rings and the cut drawn, beside
+    perimeter and widths against height. Written atomically."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from matplotlib.collections import PolyCollection
+
+    from limbscan.fileio import atomic_path
+
+    shown = mesh_ax
+    if len(shown.faces) > max_faces:
+        try:
+            import pymeshlab
+
+            ms = pymeshlab.MeshSet()
+            ms.add_mesh(pymeshlab.Mesh(np.asarray(shown.vertices, np.float64),
+                                       np.asarray(shown.faces, np.int32)))
+            # vertex clustering: fast, and plenty for a picture
+            cell = math.sqrt(2.0 * float(shown.area) / max_faces)
+            ms.meshing_decimation_clustering(threshold=pymeshlab.PureValue(cell))
+            cm = ms.current_mesh()
+            shown = trimesh.Trimesh(cm.vertex_matrix(), cm.face_matrix(), process=False)
+        except Exception:  # display only: fall back to every n-th face
+            keep = np.arange(0, len(shown.faces), len(shown.faces) // max_faces + 1)
+            shown = trimesh.Trimesh(shown.vertices, shown.faces[keep], process=False)
+    az, el = -60.0, 15.0
+    uvd = _view(np.asarray(shown.vertices), az, el)
+    tri = uvd[shown.faces]
+    order = np.argsort(tri[:, :, 2].mean(1))
+    normals_v = _view(np.asarray(shown.face_normals), az, el)
+    light = np.array([0.3, 0.5, 0.81])
+    shade = np.clip(np.abs(normals_v @ light), 0.15, 1.0)
+    colours = np.stack([0.85 * shade, 0.72 * shade, 0.62 * shade, np.ones_like(shade)], 1)
+
+    fig, (ax0, ax1) = plt.subplots(1, 2, figsize=(11, 6.5),
+                                   gridspec_kw={"width_ratios": [1.0, 1.1]})
+    ax0.add_collection(PolyCollection(list(tri[order][:, :, :2]), facecolors=colours[order],
+                                      edgecolors="none"))
+    toward = _view(np.eye(3), az, el)[:, 2]
+    for i, s in enumerate(m.slices):
+        for loop in section_loops(mesh_ax, s.height_mm):
+            p = _view(loop, az, el)
+            c = loop.mean(0)
+            front = (loop - c) @ toward >= 0
+            closed = np.vstack([p, p[:1]])
+            fr = np.append(front, front[0])
+            ax0.plot(np.where(fr, closed[:, 0], np.nan), np.where(fr, closed[:, 1], np.nan),
+                     color="tab:blue", lw=1.4)
+            ax0.plot(np.where(~fr, closed[:, 0], np.nan), np.where(~fr, closed[:, 1], np.nan),
+                     color="tab:blue", lw=0.6, ls=":")
+        if i in (0, len(m.slices) - 1):
+            ax0.annotate(f"{s.perimeter_mm:.0f} mm",
+                         (float(_view(np.array([[0.0, 0.0, s.height_mm]]), az, el)[0, 0]),
+                          float(_view(np.array([[0.0, 0.0, s.height_mm]]), az, el)[0, 1])),
+                         fontsize=7, color="tab:blue")
+    for loop in section_loops(mesh_ax, m.cut_height_mm + 1e-6):
+        p = _view(loop, az, el)
+        ax0.plot(*np.vstack([p, p[:1]])[:, :2].T, color="tab:red", lw=1.6)
+    ax0.set_aspect("equal")
+    ax0.autoscale_view()
+    ax0.set_axis_off()
+    ax0.set_title(f"ROI {m.roi_length_mm:.0f} mm, {m.volume_ml:.1f} mL "
+                  f"(red: cut at {m.cut_height_mm:.0f} mm)", fontsize=10)
+
+    h = [s.height_mm for s in m.slices]
+    ax1.plot([s.perimeter_mm for s in m.slices], h, "o-", color="tab:blue", label="perimeter")
+    ax1.set_xlabel("perimeter (mm)")
+    ax1.set_ylabel(f"height (mm, axis: {m.axis})")
+    ax1.axhline(m.cut_height_mm, color="tab:red", lw=1, ls="--", label="ROI cut")
+    ax1.axhline(m.distal_height_mm, color="grey", lw=1, ls=":", label="distal end")
+    ax1.grid(alpha=0.3)
+    ax2 = ax1.twiny()
+    ax2.plot([s.width_ml_mm for s in m.slices], h, "s--", color="tab:green", ms=4,
+             label="width ML")
+    ax2.plot([s.width_ap_mm for s in m.slices], h, "^--", color="tab:orange", ms=4,
+             label="width AP")
+    ax2.set_xlabel("width (mm)")
+    lines = ax1.get_legend_handles_labels()
+    lines2 = ax2.get_legend_handles_labels()
+    ax1.legend(lines[0] + lines2[0], lines[1] + lines2[1], fontsize=8, loc="lower left")
+    if title:
+        fig.suptitle(title, fontsize=11)
+    fig.tight_layout()
+    with atomic_path(Path(path)) as tmp:
+        fig.savefig(tmp, dpi=110, format="png")
+    plt.close(fig)

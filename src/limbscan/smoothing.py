@@ -1,0 +1,180 @@
+"""Stage F's mesh work: clean-up, base removal and surface-preserving smoothing.
+
+The raw dense mesh (millimetres, marker frame, z up from the base) may hold the base
+plate, bits of the floor and floating fragments. :func:`smooth_limb`:
+
+1. cleans it with PyMeshLab (duplicate/null faces, unreferenced vertices,
+   non-manifold edges and vertices) and closes holes of at most
+   ``max_hole_edges`` edges;
+2. removes everything below ``z = base_margin_mm`` (an exact planar cut, the rim
+   kept open), then the connected pieces with fewer than ``min_component_fraction``
+   of the faces;
+3. splits edges longer than ``refine_edge_mm`` (PyMeshLab midpoint subdivision:
+   the surface does not move, but the Laplacian's shrinkage, which grows with the
+   square of the edge length, becomes negligible);
+4. applies PyMeshLab's surface-preserving Laplacian smoothing
+   (``apply_coord_laplacian_smoothing_surface_preserving``, paper: 20 iterations,
+   90 degrees) to every vertex but those of the open rim, so the rim stays in its
+   plane;
+5. closes the rim with a planar cap on its own vertices, so the limb is watertight
+   and measurement can cap it at any ROI cut.
+
+PyMeshLab's OpenMP threads busy-wait on small shared machines; ``limbscan``
+sets ``OMP_WAIT_POLICY=PASSIVE`` before it is imported.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import trimesh
+
+from limbscan.config import SmoothConfig
+from limbscan.errors import StageError
+from limbscan.measurement import boundary_loops, cap_planar_holes, clean_mesh, close_below
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class SmoothResult:
+    mesh: trimesh.Trimesh
+    """The smoothed limb (mm, marker frame)."""
+    report: dict[str, Any] = field(default_factory=dict)
+
+
+def _meshset(mesh: trimesh.Trimesh) -> Any:
+    import pymeshlab
+
+    ms = pymeshlab.MeshSet()
+    ms.add_mesh(pymeshlab.Mesh(vertex_matrix=np.asarray(mesh.vertices, dtype=np.float64),
+                               face_matrix=np.asarray(mesh.faces, dtype=np.int32)))
+    return ms
+
+
+def _from_meshset(ms: Any) -> trimesh.Trimesh:
+    m = ms.current_mesh()
+    return trimesh.Trimesh(vertices=np.array(m.vertex_matrix(), dtype=np.float64),
+                           faces=np.array(m.face_matrix(), dtype=np.int64), process=False)
+
+
+def _mesh_stats(mesh: trimesh.Trimesh) -> dict[str, Any]:
+    return {"vertices": len(mesh.vertices), "faces": len(mesh.faces),
+            "watertight": bool(mesh.is_watertight)}
+
+
+def clean(mesh: trimesh.Trimesh, max_hole_edges: int) -> trimesh.Trimesh:
+    """PyMeshLab clean-up and closing of small holes."""
+    import pymeshlab
+
+    ms = _meshset(mesh)
+    ms.meshing_remove_duplicate_vertices()
+    ms.meshing_remove_duplicate_faces()
+    ms.meshing_remove_null_faces()
+    ms.meshing_remove_unreferenced_vertices()
+    ms.meshing_repair_non_manifold_edges(method="Remove Faces")
+    ms.meshing_repair_non_manifold_vertices()
+    ms.meshing_remove_unreferenced_vertices()
+    if max_hole_edges > 0:
+        try:
+            ms.meshing_close_holes(maxholesize=int(max_hole_edges), newfaceselected=False)
+        except pymeshlab.PyMeshLabException as exc:  # non-manifold leftovers
+            log.warning("closing small holes failed (%s); continuing without", exc)
+    return clean_mesh(_from_meshset(ms))
+
+
+def remove_small_components(mesh: trimesh.Trimesh, min_fraction: float) -> trimesh.Trimesh:
+    if min_fraction <= 0:
+        return mesh
+    ms = _meshset(mesh)
+    ms.meshing_remove_connected_component_by_face_number(
+        mincomponentsize=max(1, int(min_fraction * len(mesh.faces))), removeunref=True)
+    return _from_meshset(ms)
+
+
+def refine(mesh: trimesh.Trimesh, max_edge_mm: float, max_iterations: int = 3
+           ) -> trimesh.Trimesh:
+    """Midpoint subdivision of the edges longer than ``max_edge_mm`` (the surface is
+    unchanged; each pass halves them)."""
+    import pymeshlab
+
+    ms = _meshset(mesh)
+    ms.meshing_surface_subdivision_midpoint(iterations=max_iterations,
+                                            threshold=pymeshlab.PureValue(float(max_edge_mm)))
+    return _from_meshset(ms)
+
+
+def laplacian_surface_preserving(mesh: trimesh.Trimesh, iterations: int, angle_deg: float
+                                 ) -> trimesh.Trimesh:
+    """PyMeshLab's surface-preserving Laplacian smoothing (a vertex move is undone where
+    a face normal would turn by more than ``angle_deg``); the vertices of open borders
+    stay where they are."""
+    if iterations <= 0:
+        return mesh
+    ms = _meshset(mesh)
+    ms.compute_selection_from_mesh_border()
+    ms.apply_selection_inverse(invverts=True, invfaces=True)
+    ms.apply_coord_laplacian_smoothing_surface_preserving(
+        angledeg=float(angle_deg), iterations=int(iterations), selection=True)
+    return _from_meshset(ms)
+
+
+def smooth_limb(raw: trimesh.Trimesh, config: SmoothConfig) -> SmoothResult:
+    """Clean, cut at the base, smooth and close the limb (see the module docstring)."""
+    report: dict[str, Any] = {"input": _mesh_stats(raw)}
+    timings: dict[str, float] = {}
+    t = time.perf_counter()
+    mesh = clean(raw, config.max_hole_edges)
+    timings["clean_s"] = time.perf_counter() - t
+    report["cleaned"] = _mesh_stats(mesh)
+
+    t = time.perf_counter()
+    z = mesh.vertices[:, 2]
+    if float(z.max()) <= config.base_margin_mm:
+        raise StageError("smooth", f"no part of the mesh lies above the base margin "
+                         f"(z = {config.base_margin_mm} mm; mesh top at {float(z.max()):.1f} mm)",
+                         "check that the dense mesh is in the marker frame (z up from the "
+                         "base) and that the limb was reconstructed")
+    mesh, _ = close_below(mesh, config.base_margin_mm, require_closed=False, cap=False)
+    rim = mesh.vertices[:, 2].min() if len(mesh.vertices) else config.base_margin_mm
+    cut_h = float(rim)
+    mesh = remove_small_components(mesh, config.min_component_fraction)
+    if len(mesh.faces) == 0:
+        raise StageError("smooth", "nothing is left above the base after removing small pieces",
+                         "lower smooth.min_component_fraction or check the dense mesh")
+    timings["cut_s"] = time.perf_counter() - t
+    report["above_base"] = _mesh_stats(mesh) | {"cut_height_mm": cut_h}
+
+    if config.refine_edge_mm is not None and config.refine_edge_mm > 0:
+        t = time.perf_counter()
+        mesh = refine(mesh, config.refine_edge_mm)
+        timings["refine_s"] = time.perf_counter() - t
+        report["refined"] = _mesh_stats(mesh)
+
+    t = time.perf_counter()
+    before = mesh.vertices.copy() if len(mesh.vertices) else np.zeros((0, 3))
+    n_before = len(mesh.vertices)
+    mesh = laplacian_surface_preserving(mesh, config.iterations, config.angle_deg)
+    timings["smooth_s"] = time.perf_counter() - t
+    if len(mesh.vertices) == n_before and n_before:
+        disp = np.linalg.norm(mesh.vertices - before, axis=1)
+        report["displacement_mm"] = {"mean": float(disp.mean()), "p95": float(np.quantile(disp, 0.95)),
+                                     "max": float(disp.max())}
+
+    # close the rim left by the base cut (its vertices did not move)
+    mesh, n_cap = cap_planar_holes(mesh, cut_h, tol_mm=1e-6 * max(1.0, float(mesh.scale)))
+    report["cap_faces"] = n_cap
+    report["output"] = _mesh_stats(mesh)
+    report["timings"] = {k: round(v, 3) for k, v in timings.items()}
+    if mesh.is_watertight:
+        report["volume_ml"] = float(mesh.volume) / 1000.0
+    else:
+        loops, bad = boundary_loops(mesh)
+        report["output"]["boundary_loops"] = len(loops) + bad
+        log.warning("the smoothed limb is not watertight (%d open boundary loop(s))",
+                    len(loops) + bad)
+    return SmoothResult(mesh, report)
