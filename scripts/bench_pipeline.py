@@ -19,6 +19,8 @@ import time
 from pathlib import Path
 from typing import Any
 
+import yaml
+
 ROOT = Path(__file__).resolve().parents[1]
 REAL_LIMB = ROOT.parent / "shared" / "data" / "limbs" / "tt_scan_ampscan.stl"
 PHANTOMS = ["tt-conical", "tt-cylindrical", "tf-aqua", "tf-ischial", f"mesh:{REAL_LIMB}"]
@@ -33,7 +35,7 @@ def _short(phantom: str) -> str:
 
 def _find(d: dict[str, Any], *names: str) -> Any:
     """First of ``names`` found in ``d`` or its nested 'metrics' mapping."""
-    for source in (d, d.get("metrics", {}) if isinstance(d.get("metrics"), dict) else {}):
+    for source in (d, d.get("figures", {}) if isinstance(d.get("figures"), dict) else {}):
         for n in names:
             if n in source:
                 v = source[n]
@@ -64,8 +66,15 @@ def run_one(phantom: str, preset: str, seed: int, out: Path) -> dict[str, Any]:
     if code != 0:
         return {**row, "status": f"run failed ({code})"}
     cmp_json = work / "compare.json"
+    roi = yaml.safe_load((scan / "scan.yaml").read_text()).get("roi") or {}
+    flags = {"length_mm": "--roi-length", "height_mm": "--roi-height", "landmark_mm": "--landmark"}
+    roi_args: list[str] = []
+    for key, flag in flags.items():
+        if roi.get(key) is not None:
+            value = roi[key]
+            roi_args = [flag, *([str(v) for v in value] if isinstance(value, list) else [str(value)])]
     cli(["compare", str(work / "result" / "limb.ply"), str(scan / "ground_truth" / "limb.ply"),
-         "--no-align", "--json", str(cmp_json)])
+         "--no-align", *roi_args, "--json", str(cmp_json)])
     if not cmp_json.is_file():
         return {**row, "status": "compare failed"}
     data = json.loads(cmp_json.read_text())
@@ -76,8 +85,8 @@ def run_one(phantom: str, preset: str, seed: int, out: Path) -> dict[str, Any]:
     row["hausdorff_mm"] = _find(data, "hausdorff_mm", "hausdorff")
     row["mae_deg"] = _find(data, "mae_deg", "mae")
     row["volume_error_pct"] = _find(data, "volume_error_pct", "verel_pct", "verel")
-    row["perimeter_error_max_pct"] = _find(data, "perimeter_error_max_pct", "perimeter_max_abs_pct")
-    row["pass"] = _find(data, "pass", "all_pass", "passed")
+    row["perimeter_error_max_pct"] = _find(data, "perimeter_error_max_abs_pct")
+    row["pass"] = data.get("passed")
     row["status"] = "ok"
     return row
 

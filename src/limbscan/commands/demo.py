@@ -11,6 +11,8 @@ import logging
 import tempfile
 from pathlib import Path
 
+import yaml
+
 from limbscan.errors import LimbscanError, StageError
 
 log = logging.getLogger(__name__)
@@ -58,8 +60,10 @@ def main(args: argparse.Namespace) -> int:
     for s in meas["slices"]:
         print(f"  height {s['height_mm']:7.1f} mm  perimeter {s['perimeter_mm']:7.1f} mm")
     report = out / "compare.json"
+    roi = yaml.safe_load((scan / "scan.yaml").read_text()).get("roi") or {}
+    roi_args = ["--roi-height", str(roi["height_mm"])] if roi.get("height_mm") else []
     code = cli(["compare", str(result), str(scan / "ground_truth" / "limb.ply"), "--no-align",
-                "--json", str(report), *debug])
+                *roi_args, "--json", str(report), *debug])
     if not report.is_file():
         raise LimbscanError("the comparison with the ground truth produced no report")
     print(f"\naccuracy against the ground truth: {report}")
