@@ -4,6 +4,7 @@ several sides, drawn as depth-sorted, back-face-culled, shaded triangles."""
 from __future__ import annotations
 
 import io
+import math
 from collections.abc import Sequence
 
 import matplotlib
@@ -29,8 +30,8 @@ VIEWS: tuple[tuple[str, float], ...] = (
 def decimate(
     mesh: trimesh.Trimesh, values: np.ndarray, max_faces: int
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Vertices, faces and per-vertex values of a mesh reduced to ``max_faces``
-    (quadric decimation; values carried over from the nearest original vertex)."""
+    """Vertices, faces and per-vertex values of a mesh reduced to about ``max_faces``
+    (vertex clustering; values carried over from the nearest original vertex)."""
     v = np.asarray(mesh.vertices, dtype=np.float64)
     f = np.asarray(mesh.faces, dtype=np.int64)
     if len(f) <= max_faces:
@@ -38,7 +39,9 @@ def decimate(
     om = o3d.geometry.TriangleMesh(
         o3d.utility.Vector3dVector(v), o3d.utility.Vector3iVector(f.astype(np.int32))
     )
-    small = om.simplify_quadric_decimation(int(max_faces))
+    # Vertex clustering is linear-time (quadric decimation takes ~20 s on 400k faces).
+    voxel = 1.6 * math.sqrt(float(mesh.area) / max_faces)
+    small = om.simplify_vertex_clustering(voxel, o3d.geometry.SimplificationContraction.Average)
     sv = np.asarray(small.vertices)
     sf = np.asarray(small.triangles, dtype=np.int64)
     _, idx = cKDTree(v).query(sv)
