@@ -106,6 +106,8 @@ class MarkersConfig:
     """Detections with a side shorter than this (px) are rejected."""
     min_tag_frames: int = 2
     """Tags seen in fewer frames than this are left out of the map."""
+    weight_by_precision: bool = True
+    """Weight each marker observation by the precision of its fitted edges."""
 
 
 @dataclass(frozen=True)
@@ -144,6 +146,16 @@ class DenseConfig:
     """Reference views that get a depth map."""
     voxel_mm: float = 1.0
     """TSDF voxel size (mm)."""
+    pairs_per_view: int = 2
+    """Built-in backend: stereo partners per reference view (one depth map each)."""
+    carve_views: int = 60
+    """Built-in backend: views whose masks carve the silhouette hull."""
+    silhouette_margin_px: float = 1.0
+    """Built-in backend: masks are grown by this many pixels before carving."""
+    band_mm: float = 12.0
+    """Built-in backend: depth of the fusion band inside the silhouette hull (mm)."""
+    z_min_mm: float = -2.0
+    """The volume is cut at this height (mm, marker frame); the base below is dropped."""
     openmvs_resolution_level: int = 1
     """OpenMVS --resolution-level (each level halves the image size)."""
     openmvs_max_resolution: int = 2560

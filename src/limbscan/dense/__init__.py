@@ -1,0 +1,1 @@
+"""Dense reconstruction backends (built-in CPU stereo + fusion, OpenMVS)."""

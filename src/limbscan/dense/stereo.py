@@ -1,0 +1,174 @@
+"""Depth maps from rectified stereo pairs: OpenCV semi-global matching + NCC sub-pixel refinement.
+
+Each depth map lives in the *rectified* reference camera (the reference camera
+rotated by the rectifying rotation, with the rectified intrinsics), so no
+re-sampling of depths is needed: the fusion treats it as one more pinhole camera.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+from numpy.typing import NDArray
+
+from limbscan.dense.views import F32, FloatArray, View, project
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class DepthMap:
+    """A depth map (mm along the optical axis; 0 = no depth) of a pinhole camera."""
+
+    name: str
+    depth: NDArray[np.float32]
+    K: FloatArray
+    R: FloatArray
+    t: FloatArray
+    image: NDArray[np.uint8] | None = None
+    """The rectified reference image (grey), for colours and previews."""
+
+    @property
+    def size(self) -> tuple[int, int]:
+        return int(self.depth.shape[1]), int(self.depth.shape[0])
+
+    @property
+    def valid(self) -> NDArray[np.bool_]:
+        return np.asarray(self.depth > 0)
+
+    @property
+    def center(self) -> FloatArray:
+        return -self.R.T @ self.t
+
+    def points(self) -> tuple[F32, NDArray[np.intp]]:
+        """World points of the valid pixels (3 x N float32) and their flat pixel indices."""
+        idx = np.flatnonzero(self.valid)
+        w = self.depth.shape[1]
+        v, u = np.divmod(idx, w)
+        z = self.depth.reshape(-1)[idx].astype(np.float32)
+        Kinv = np.linalg.inv(self.K)
+        pix = np.stack([u, v, np.ones_like(u)]).astype(np.float32)
+        cam = (Kinv.astype(np.float32) @ pix) * z[None, :]
+        world = self.R.T.astype(np.float32) @ (cam - self.t.astype(np.float32)[:, None])
+        return world, idx
+
+    def project(self, pts: F32) -> tuple[F32, F32, F32]:
+        """``u, v, z`` of world points given as 3 x N float32."""
+        return project(self.K, self.R, self.t, pts)
+
+
+@dataclass(frozen=True)
+class StereoParams:
+    """Semi-global matching settings (sizes in pixels of the depth-map images)."""
+
+    block_size: int = 5
+    uniqueness: int = 5
+    speckle_window: int = 60
+    speckle_range: int = 2
+    mask_erode_px: int = 2
+    ncc_refine: bool = True
+    ncc_window: int = 7
+    disparity_margin: int = 8
+
+
+def _sgbm(params: StereoParams, min_disp: int, num_disp: int) -> cv2.StereoSGBM:
+    bs = params.block_size
+    return cv2.StereoSGBM.create(
+        minDisparity=min_disp, numDisparities=num_disp, blockSize=bs,
+        P1=8 * bs * bs, P2=32 * bs * bs, disp12MaxDiff=1, preFilterCap=63,
+        uniquenessRatio=params.uniqueness, speckleWindowSize=params.speckle_window,
+        speckleRange=params.speckle_range, mode=cv2.StereoSGBM_MODE_SGBM_3WAY)
+
+
+def _box_mean(img: NDArray[np.float32], win: int) -> NDArray[np.float32]:
+    out = np.asarray(cv2.blur(img, (win, win), borderType=cv2.BORDER_REFLECT), dtype=np.float32)
+    return out
+
+
+def refine_ncc(left: NDArray[np.float32], right: NDArray[np.float32], disp: NDArray[np.float32],
+               valid: NDArray[np.bool_], win: int) -> NDArray[np.float32]:
+    """Sub-pixel disparity refinement: parabola through windowed NCC at d-1, d, d+1.
+
+    The right image is warped by the current disparity (plus each offset) with
+    ``cv2.remap``; the NCC windows are box filters, so the whole step is vectorised.
+    """
+    h, w = left.shape
+    xs = np.broadcast_to(np.arange(w, dtype=np.float32)[None, :], (h, w))
+    ys = np.broadcast_to(np.arange(h, dtype=np.float32)[:, None], (h, w)).copy()
+    d = np.where(valid, disp, 0.0).astype(np.float32)
+    mu_l = _box_mean(left, win)
+    var_l = _box_mean(left * left, win) - mu_l * mu_l
+    scores = []
+    for off in (-1.0, 0.0, 1.0):
+        mx = (xs - d - off).astype(np.float32)
+        warped = np.asarray(cv2.remap(right, mx, ys, cv2.INTER_CUBIC, borderMode=cv2.BORDER_REFLECT),
+                            dtype=np.float32)
+        mu_r = _box_mean(warped, win)
+        var_r = _box_mean(warped * warped, win) - mu_r * mu_r
+        cov = _box_mean(left * warped, win) - mu_l * mu_r
+        scores.append(cov / np.sqrt(np.maximum(var_l * var_r, 1e-6)))
+    s_m, s_0, s_p = scores
+    denom = s_m - 2.0 * s_0 + s_p
+    ok = valid & (denom < -1e-4) & (s_0 >= s_m) & (s_0 >= s_p)
+    delta = np.zeros_like(d)
+    np.divide(0.5 * (s_m - s_p), denom, out=delta, where=ok)
+    delta = np.clip(delta, -1.0, 1.0)
+    out = np.where(ok, d + delta, d).astype(np.float32)
+    # Weak correlation: drop the pixel.
+    out[valid & (s_0 < 0.5)] = 0.0
+    out[~valid] = 0.0
+    return out
+
+
+def compute_depth(ref: View, src: View, depth_range: tuple[float, float],
+                  params: StereoParams | None = None) -> DepthMap | None:
+    """Depth map of ``ref`` from the pair (ref, src), in ref's rectified camera.
+
+    ``depth_range`` is the object's (min, max) depth in the reference camera (mm),
+    which bounds the disparity search. Returns ``None`` when the pair does not
+    rectify horizontally.
+    """
+    params = params or StereoParams()
+    size = ref.size
+    R_rel = src.R @ ref.R.T
+    t_rel = src.t - R_rel @ ref.t
+    R1, R2, P1, P2, _Q, _r1, _r2 = cv2.stereoRectify(
+        ref.K, np.zeros(5), src.K, np.zeros(5), size, R_rel, t_rel.reshape(3, 1),
+        flags=cv2.CALIB_ZERO_DISPARITY, alpha=-1)
+    if abs(P2[1, 3]) > abs(P2[0, 3]):
+        log.debug("pair %s/%s rectifies vertically, skipped", ref.name, src.name)
+        return None
+    fb = -float(P2[0, 3])  # disparity = fb / Z
+    zmin, zmax = depth_range
+    # Depth in the rectified camera differs slightly from the original one; pad the range.
+    d_a, d_b = fb / (zmax * 1.05), fb / (zmin * 0.95)
+    lo, hi = min(d_a, d_b), max(d_a, d_b)
+    min_disp = int(np.floor(lo)) - params.disparity_margin
+    num_disp = int(np.ceil((hi - min_disp + params.disparity_margin) / 16.0)) * 16
+    m1x, m1y = cv2.initUndistortRectifyMap(ref.K, np.zeros(5), R1, P1, size, cv2.CV_32FC1)
+    m2x, m2y = cv2.initUndistortRectifyMap(src.K, np.zeros(5), R2, P2, size, cv2.CV_32FC1)
+    left = np.asarray(cv2.remap(ref.grey(), m1x, m1y, cv2.INTER_LINEAR), dtype=np.uint8)
+    right = np.asarray(cv2.remap(src.grey(), m2x, m2y, cv2.INTER_LINEAR), dtype=np.uint8)
+    mask = cv2.remap(ref.mask.astype(np.uint8), m1x, m1y, cv2.INTER_NEAREST) > 0
+    if params.mask_erode_px > 0:
+        k = 2 * params.mask_erode_px + 1
+        mask = cv2.erode(mask.astype(np.uint8), np.ones((k, k), np.uint8)) > 0
+    raw = _sgbm(params, min_disp, num_disp).compute(left, right).astype(np.float32) / 16.0
+    valid = mask & (raw >= min_disp)
+    if params.ncc_refine:
+        disp = refine_ncc(left.astype(np.float32), right.astype(np.float32), raw, valid,
+                          params.ncc_window)
+    else:
+        disp = np.where(valid, raw, 0.0).astype(np.float32)
+    valid = valid & (disp != 0)
+    depth = np.zeros(disp.shape, np.float32)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        depth[valid] = (fb / disp[valid]).astype(np.float32)
+    depth[(depth < zmin * 0.9) | (depth > zmax * 1.1)] = 0.0
+    K_r = np.asarray(P1[:3, :3], dtype=np.float64)
+    R_r = np.asarray(R1, dtype=np.float64) @ ref.R
+    t_r = np.asarray(R1, dtype=np.float64) @ ref.t
+    return DepthMap(ref.name, depth, K_r, R_r, t_r, left)
