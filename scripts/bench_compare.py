@@ -23,6 +23,7 @@ from pathlib import Path
 
 import numpy as np
 import trimesh
+from scipy import sparse
 from scipy.spatial.transform import Rotation
 
 
@@ -37,15 +38,24 @@ def build(phantom: str, target: int, seed: int, workdir: Path) -> tuple[Path, Pa
         v, f = trimesh.remesh.subdivide_loop(ref.vertices, ref.faces, iterations=1)
         ref = trimesh.Trimesh(v, f)
     rng = np.random.default_rng(seed)
-    sigma, bump_h = 0.1, 1.0
+    sigma, bump_h = 0.15, 1.0
     test = ref.copy()
     z = ref.vertices[:, 2]
     band = np.flatnonzero(np.abs(z - (z.max() - 70.0)) < 5.0)  # inside the 150 mm ROI
     top = ref.vertices[band[np.argmax(ref.vertices[band, 0])]]
     bump = bump_h * np.exp(-0.5 * (np.linalg.norm(ref.vertices - top, axis=1) / 5.0) ** 2)
-    test.vertices = (
-        ref.vertices + ref.vertex_normals * (rng.normal(0, sigma, len(ref.vertices)) + bump)[:, None]
-    )
+    # Spatially smooth noise (like a reconstruction's low-frequency error), scaled to sigma.
+    noise = rng.normal(0, 1.0, len(ref.vertices))
+    edges = ref.edges_unique
+    n = len(ref.vertices)
+    adj = sparse.coo_matrix(
+        (np.ones(2 * len(edges)), (edges.ravel(), edges[:, ::-1].ravel())), shape=(n, n)
+    ).tocsr()
+    adj = sparse.diags(1.0 / np.asarray(adj.sum(axis=1)).ravel()) @ adj
+    for _ in range(30):
+        noise = 0.5 * noise + 0.5 * (adj @ noise)
+    noise *= sigma / noise.std()
+    test.vertices = ref.vertices + ref.vertex_normals * (noise + bump)[:, None]
     T = np.eye(4)
     T[:3, :3] = Rotation.random(random_state=seed).as_matrix()
     T[:3, 3] = rng.uniform(-50, 50, 3)
@@ -132,7 +142,7 @@ def main() -> int:
     md = [
         "# bench: limbscan compare\n",
         f"`{record['command']}` - {args.phantom} phantom, {info['vertices_ref']} / {info['vertices_test']} "
-        f"vertices (reference / test), test = noise sigma {info['noise_sigma_mm']} mm + "
+        f"vertices (reference / test), test = smooth noise sigma {info['noise_sigma_mm']} mm + "
         f"{info['bump_mm']} mm bump + random rigid motion; ROI length 150 mm.\n",
         f"Machine: {os.cpu_count()} CPUs shared with other jobs (1-min load average {load:.1f} "
         "before the runs).\n",
