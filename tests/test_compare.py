@@ -227,3 +227,45 @@ def test_help() -> None:
         with pytest.raises(SystemExit) as exc:
             main([cmd, "--help"])
         assert exc.value.code == 0
+
+
+def test_landmark_roi_equals_length_roi(sphere: trimesh.Trimesh) -> None:
+    test = _scaled(sphere, R + 0.2)
+    by_landmark = compare_meshes(
+        test, sphere, CompareOptions(align=False, roi=RoiSpec(landmark_mm=(0, 0, 60)))
+    )
+    by_length = compare_meshes(test, sphere, CompareOptions(align=False, roi=RoiSpec(length_mm=R)))
+    assert by_landmark.cut_height_mm == pytest.approx(by_length.cut_height_mm, abs=1e-6)
+    assert by_landmark.figures()["volume_error_pct"] == pytest.approx(by_length.figures()["volume_error_pct"])
+    # Only the upper half is in the ROI.
+    assert by_landmark.figures()["n_reference_points"] < 0.55 * len(sphere.vertices)
+
+
+def test_open_reference_warns_and_still_measures_surface(sphere: trimesh.Trimesh) -> None:
+    """A reference with a hole and no ROI: no volume (explicit warning), surface metrics still."""
+    ref = sphere.copy()
+    ref.update_faces(ref.triangles_center[:, 2] > 20.0)
+    ref.remove_unreferenced_vertices()
+    comp = compare_meshes(_scaled(sphere, R + 0.2), ref, CompareOptions(align=False))
+    assert any("not measurable" in w for w in comp.warnings)
+    f = comp.figures()
+    assert f["volume_error_pct"] is None
+    assert f["mre_mm"] == pytest.approx(0.2, abs=0.01)
+    assert {c["key"]: c["passed"] for c in comp.checks()}["volume_error_pct"] is None
+    json.dumps(comp.to_json(), allow_nan=False)
+
+
+def test_partial_test_mesh_aligns_and_warns(ischial: trimesh.Trimesh) -> None:
+    """A test mesh covering only the distal 100 mm: alignment holds (reverse overlap),
+    the unmatched part of a 200 mm ROI is reported."""
+    test = ischial.copy()
+    test.update_faces(test.triangles_center[:, 2] > test.vertices[:, 2].max() - 100.0)
+    test.remove_unreferenced_vertices()
+    T = np.eye(4)
+    T[:3, :3] = Rotation.from_euler("z", 25, degrees=True).as_matrix()
+    test.apply_transform(T)
+    comp = compare_meshes(test, ischial, CompareOptions(roi=RoiSpec(length_mm=200)))
+    assert comp.registration.converged
+    assert comp.figures()["rmse_mm"] < 0.01
+    assert any("found the test surface" in w for w in comp.warnings)
+    assert any("not measurable" in w for w in comp.warnings)  # open test mesh: no volume

@@ -16,8 +16,10 @@ import trimesh
 log = logging.getLogger(__name__)
 
 MIN_FITNESS = 0.6
-"""Below this ICP fitness (fraction of test points with a reference point within the
-final correspondence distance) the alignment is reported as not converged."""
+"""Below this overlap (the larger of the fraction of test points with a reference point
+within the final correspondence distance and the converse fraction of reference
+points, so that a test mesh longer or shorter than the reference still counts) the
+alignment is reported as not converged."""
 
 
 @dataclass(frozen=True)
@@ -36,11 +38,14 @@ class Registration:
     coarse_fitness: float
     converged: bool
     warnings: list[str] = field(default_factory=list)
+    reverse_fitness: float = 1.0
+    """Fraction of (sampled) reference points with a test point within ``max_distance_mm``."""
 
     def to_json(self) -> dict[str, Any]:
         return {
             "transform": np.asarray(self.transform).tolist(),
             "fitness": self.fitness,
+            "reverse_fitness": self.reverse_fitness,
             "inlier_rmse_mm": self.inlier_rmse_mm,
             "max_distance_mm": self.max_distance_mm,
             "coarse": self.coarse,
@@ -105,6 +110,15 @@ def _evaluate(
     return float(ev.fitness), float(ev.inlier_rmse)
 
 
+def _overlap(
+    src: o3d.geometry.PointCloud, dst: o3d.geometry.PointCloud, dist: float, transform: np.ndarray
+) -> tuple[float, float, float, float]:
+    """(larger of both fitnesses, test->ref fitness, test->ref inlier RMSE, ref->test fitness)."""
+    fit, rmse = _evaluate(src, dst, dist, transform)
+    rev, _ = _evaluate(dst, src, dist, np.linalg.inv(transform))
+    return max(fit, rev), fit, rmse, rev
+
+
 def _multi_scale_icp(
     src: o3d.geometry.PointCloud,
     dst: o3d.geometry.PointCloud,
@@ -163,21 +177,21 @@ def register(
     best_name, best_t, best_fit = "identity", np.eye(4), (-1.0, 0.0)
     for name, start in starts.items():
         t = _multi_scale_icp(src, dst, voxel, start, (1.0, 0.5), (3.0, 1.5))
-        fit, rmse = _evaluate(src, dst, coarse_dist, t)
+        fit, _, rmse, _ = _overlap(src, dst, coarse_dist, t)
         log.debug("coarse start %s: fitness %.3f rmse %.3f", name, fit, rmse)
         if (fit, -rmse) > best_fit:
             best_name, best_t, best_fit = name, t, (fit, -rmse)
     # Fine: (nearly) full-density point-to-plane ICP down to a correspondence distance of 0.3 voxel.
     fine = _multi_scale_icp(src, dst, voxel, best_t, (0.25, 0.05), (0.75, 0.3))
     final_dist = 0.75 * voxel
-    fitness, rmse = _evaluate(src, dst, final_dist, fine)
-    converged = fitness >= MIN_FITNESS
+    overlap, fitness, rmse, reverse = _overlap(src, dst, final_dist, fine)
+    converged = overlap >= MIN_FITNESS
     if not converged:
         warnings.append(
-            f"alignment did not converge: ICP fitness {fitness:.2f} < {MIN_FITNESS} (only "
-            f"{100 * fitness:.0f}% of test points within {final_dist:.2f} mm of the reference); "
+            f"alignment did not converge: ICP fitness {fitness:.2f} (reverse {reverse:.2f}) < {MIN_FITNESS}: "
+            f"only {100 * overlap:.0f}% of the points lie within {final_dist:.2f} mm of the other mesh; "
             "the metrics below are not trustworthy -- check that both meshes show the same limb "
             "and crop the test mesh, or pre-align it and use --no-align"
         )
     log.info("registration: start %s, fitness %.3f, inlier RMSE %.3f mm", best_name, fitness, rmse)
-    return Registration(fine, fitness, rmse, final_dist, best_name, best_fit[0], converged, warnings)
+    return Registration(fine, fitness, rmse, final_dist, best_name, best_fit[0], converged, warnings, reverse)
