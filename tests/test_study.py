@@ -196,3 +196,21 @@ def test_bad_tables(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     assert len(err.splitlines()) == 1 and "limb_model" in err and "repeat" in err
     assert main(["study", str(tmp_path / "missing.csv"), "--out", str(tmp_path / "o")]) == 2
     assert "does not exist" in capsys.readouterr().err
+
+
+def test_bad_scans_become_warnings(study: Path) -> None:
+    """A missing mesh and a mesh in metres are skipped with a warning; the rest is studied."""
+    metres = trimesh.load(study / "sphere_video_0.ply")
+    metres.apply_scale(0.001)
+    metres.export(study / "metres.ply")
+    lines = ["scan,mesh,limb_model,modality,repeat", "ref,sphere_ref.ply,sphere,reference,"]
+    lines += [f"v{r},sphere_video_{r}.ply,sphere,video,{r}" for r in range(3)]
+    lines += ["gone,missing.ply,sphere,video,3", "m,metres.ply,sphere,video,4"]
+    table = study / "bad_scans.csv"
+    table.write_text("\n".join(lines) + "\n")
+    out = study / "out_bad"
+    assert main(["study", str(table), "--out", str(out), "--no-align"]) == 0
+    summary = json.loads((out / "study.json").read_text())
+    assert sorted(r["scan"] for r in summary["scans"]) == ["v0", "v1", "v2"]
+    text = " ".join(summary["warnings"])
+    assert "missing.ply" in text and "units mismatch" in text and "--test-scale" not in text

@@ -61,10 +61,10 @@ def main(args: argparse.Namespace) -> int:
     )
     meshes = [load_mesh(p, f"MESH {i + 1}", args.scale) for i, p in enumerate(args.meshes)]
     for i, m in enumerate(meshes[1:], 2):
-        check_units(m, meshes[0], str(args.meshes[i - 1]), str(args.meshes[0]))
+        check_units(m, meshes[0], str(args.meshes[i - 1]), str(args.meshes[0]), None)
     ref = load_mesh(args.reference, "REF", args.scale) if args.reference else None
     if ref is not None:
-        check_units(meshes[0], ref, str(args.meshes[0]), str(args.reference))
+        check_units(meshes[0], ref, str(args.meshes[0]), str(args.reference), None)
     rep = repeatability(
         meshes, [str(p) for p in args.meshes], ref, str(args.reference) if args.reference else None, options
     )

@@ -181,12 +181,13 @@ def compare_meshes(
     options: CompareOptions | None = None,
     test_name: str = "TEST",
     ref_name: str = "REF",
+    scale_options: tuple[str, str] | None = ("--test-scale", "--ref-scale"),
 ) -> Comparison:
     """Align ``test`` onto ``ref`` (unless ``options.align`` is False) and compute every
     accuracy figure of the paper inside the reference's ROI."""
     options = options or CompareOptions()
     t0 = time.perf_counter()
-    check_units(test, ref, test_name, ref_name)
+    check_units(test, ref, test_name, ref_name, scale_options)
     warnings: list[str] = []
     reg = register(test, ref, voxel_mm=options.voxel_mm) if options.align else identity_registration()
     warnings.extend(reg.warnings)

@@ -50,7 +50,13 @@ def diagonal(mesh: trimesh.Trimesh) -> float:
     return float(np.linalg.norm(hi - lo))
 
 
-def check_units(test: trimesh.Trimesh, ref: trimesh.Trimesh, test_name: str, ref_name: str) -> None:
+def check_units(
+    test: trimesh.Trimesh,
+    ref: trimesh.Trimesh,
+    test_name: str,
+    ref_name: str,
+    options: tuple[str, str] | None = ("--test-scale", "--ref-scale"),
+) -> None:
     """Raise a one-line :class:`InputError` when the two meshes are obviously in
     different units (bounding-box diagonals differ by a factor of 8 or more), with the
     scale factor that would fix it; also when the reference is too small to be a limb
@@ -62,15 +68,19 @@ def check_units(test: trimesh.Trimesh, ref: trimesh.Trimesh, test_name: str, ref
     if ratio >= 8 or ratio <= 1 / 8:
         big = max(ratio, 1 / ratio)
         factor = min(_KNOWN_FACTORS, key=lambda f: abs(np.log(big / f)))
-        which, opt = (test_name, "--test-scale") if ratio > 1 else (ref_name, "--ref-scale")
+        which = test_name if ratio > 1 else ref_name
         guess = {10.0: "centimetres", 25.4: "inches", 1000.0: "metres"}[factor]
         raise InputError(
             f"units mismatch suspected: bounding-box diagonal of {test_name} is {d_test:.4g} and of "
             f"{ref_name} {d_ref:.4g} (ratio {ratio:.4g}); {which} looks like {guess}",
-            f"rescale it, e.g. {opt} {factor:g}",
+            f"rescale it, e.g. {options[0] if ratio > 1 else options[1]} {factor:g}"
+            if options
+            else f"rescale {which} by {factor:g} to millimetres (every mesh must be in mm)",
         )
     if d_ref < 20:
         raise InputError(
             f"{ref_name} is only {d_ref:.4g} units across: both meshes look like metres, not millimetres",
-            "rescale both, e.g. --test-scale 1000 --ref-scale 1000",
+            f"rescale both, e.g. {options[0]} 1000 {options[1]} 1000"
+            if options
+            else "rescale them, e.g. --scale 1000",
         )

@@ -267,7 +267,7 @@ def repeatability(
     for name, m in progress(list(zip(names, aligned, strict=True)), "volumes and perimeters"):
         try:
             comp = compare_meshes(
-                m, base, opts if reference is not None else _no_align(opts), name, base_name
+                m, base, opts if reference is not None else _no_align(opts), name, base_name, None
             )
         except InputError as exc:
             warnings.append(f"{name}: not compared: {exc.one_line()}")

@@ -272,7 +272,7 @@ def run_study(table: StudyTable, out: Path, options: CompareOptions, repeat_min:
                     result = None
             if result is None:
                 try:
-                    comp = compare_meshes(mesh, ref, options, str(s.mesh), str(ref_path))
+                    comp = compare_meshes(mesh, ref, options, str(s.mesh), str(ref_path), None)
                 except InputError as exc:
                     warnings.append(f"{s.scan}: {exc.one_line()}")
                     continue
