@@ -269,3 +269,24 @@ def test_partial_test_mesh_aligns_and_warns(ischial: trimesh.Trimesh) -> None:
     assert comp.figures()["rmse_mm"] < 0.01
     assert any("found the test surface" in w for w in comp.warnings)
     assert any("not measurable" in w for w in comp.warnings)  # open test mesh: no volume
+
+
+def test_reference_with_hole_inside_roi(sphere: trimesh.Trimesh) -> None:
+    """A hole in the reference's ROI: surface metrics with the same cut, no VErel, a warning."""
+    ref = sphere.copy()
+    direction = np.array([1.0, 0.0, 0.4]) / np.linalg.norm([1.0, 0.0, 0.4])
+    side = np.linalg.norm(ref.triangles_center - (CENTRE + R * direction), axis=1) < 6.0
+    ref.update_faces(~side)
+    ref.remove_unreferenced_vertices()
+    comp = compare_meshes(
+        _scaled(sphere, R + 0.2), ref, CompareOptions(align=False, roi=RoiSpec(length_mm=60))
+    )
+    assert comp.cut_height_mm == pytest.approx(110.0 - 60.0, abs=1e-6)
+    assert comp.figures()["volume_error_pct"] is None
+    assert comp.figures()["mre_mm"] == pytest.approx(0.2, abs=0.01)
+    assert any("not measurable" in w for w in comp.warnings)
+
+
+def test_roi_longer_than_reference_is_an_error(sphere: trimesh.Trimesh) -> None:
+    with pytest.raises(InputError, match=r"REF: .*longer than the limb"):
+        compare_meshes(sphere.copy(), sphere, CompareOptions(align=False, roi=RoiSpec(length_mm=500)))

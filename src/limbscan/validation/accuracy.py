@@ -150,26 +150,48 @@ class Comparison:
         }
 
 
+_GEOMETRY_PROBLEMS = ("watertight", "hole", "winding", "manifold", "not closed", "no positive volume")
+"""Words of measurement errors caused by the mesh's surface (not by the ROI definition)."""
+
+
+def _plain_cut_height(z: np.ndarray, roi: RoiSpec, frame: np.ndarray, axis: str) -> float:
+    """The cut height as :mod:`limbscan.measurement` defines it, for a mesh it cannot cut."""
+    zmin, zmax = float(z.min()), float(z.max())
+    if roi.length_mm is not None:
+        cut = zmax - float(roi.length_mm)
+    elif roi.height_mm is not None:
+        cut = float(roi.height_mm)
+    elif roi.landmark_mm is not None:
+        cut = float((np.asarray(frame) @ np.array([*map(float, roi.landmark_mm), 1.0]))[2])
+    else:
+        cut = 0.0 if axis == "base-normal" else zmin
+    return max(cut, zmin)
+
+
 def _ref_roi(
     ref: trimesh.Trimesh, options: CompareOptions, warnings: list[str]
 ) -> tuple[np.ndarray, float, measurement.Measurements | None, RoiSpec]:
     """Frame, cut height, measurements of the reference ROI, and the ROI to apply to the
-    test (the same plane, as a height in the reference's axial frame)."""
+    test (the same plane, as a height in the reference's axial frame).
+
+    A reference whose ROI cannot be closed (holes, open rim inside the ROI) still gives
+    the surface metrics: the cut height is then taken from the ROI definition and
+    VErel/perimeters are left out with a warning. ROI definitions that do not fit the
+    reference (longer than the limb, above its distal end) are errors."""
     frame = measurement.limb_frame(ref, options.axis)
     try:
         cut = measurement.cut_roi_axial(ref, options.roi, options.axis, frame)
+        ref_m = measurement.measure_cut(cut, options.n_slices, options.axis)
     except InputError as exc:
-        if options.roi != RoiSpec() or "watertight" not in exc.message:
+        if not any(word in exc.message for word in _GEOMETRY_PROBLEMS):
             raise InputError(f"REF: {exc.message}", exc.hint) from exc
-        # An open reference without an ROI: surface metrics on the whole mesh only.
         warnings.append(
-            f"reference ROI volume not measurable ({exc.message}); give --roi-length, "
-            "--roi-height or --landmark below the reference's open rim to get VErel and "
-            "perimeter errors"
+            f"reference ROI volume and perimeters not measurable ({exc.message}); surface metrics only "
+            "-- close the reference's holes, or choose an ROI (--roi-length, --roi-height, --landmark) "
+            "that ends below its open rim"
         )
         z = trimesh.transform_points(ref.vertices, frame)[:, 2]
-        return frame, float(z.min()), None, RoiSpec()
-    ref_m = measurement.measure_cut(cut, options.n_slices, options.axis)
+        return frame, _plain_cut_height(z, options.roi, frame, options.axis), None, RoiSpec()
     whole = cut.n_cap_faces == 0
     test_roi = RoiSpec() if whole else RoiSpec(height_mm=cut.cut_height_mm)
     return frame, cut.cut_height_mm, ref_m, test_roi
