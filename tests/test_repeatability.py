@@ -136,3 +136,28 @@ def test_cli_needs_three_meshes(
     sphere.export(p)
     assert main(["repeatability", str(p), str(p)]) == 2
     assert "at least 3" in capsys.readouterr().err
+
+
+def test_repeats_in_different_frames_are_aligned() -> None:
+    """Three noisy repeats of an asymmetric phantom, each moved rigidly: after alignment
+    the pooled SD is that of two independent noisy surfaces (sqrt(2)*sigma)."""
+    from scipy.spatial.transform import Rotation
+
+    from limbscan.synth.phantoms import get_phantom
+
+    base = get_phantom("tf-ischial").mesh
+    sigma = 0.1
+    meshes = []
+    for seed in range(3):
+        m = _noisy(base, sigma, 100 + seed)
+        T = np.eye(4)
+        T[:3, :3] = Rotation.random(random_state=seed).as_matrix()
+        T[:3, 3] = [20.0 * seed, -10.0, 5.0]
+        m.apply_transform(T)
+        meshes.append(m)
+    rep, aligned = surface_repeatability(meshes, align=True)
+    assert all(r.converged for r in rep.registrations)
+    assert rep.pooled_sd_mm == pytest.approx(math.sqrt(2) * sigma, rel=0.1)
+    # Aligned repeats lie on the medoid's frame: their centroids coincide.
+    centroids = np.array([m.vertices.mean(axis=0) for m in aligned])
+    assert np.ptp(centroids, axis=0).max() < 0.1

@@ -154,13 +154,15 @@ def register(
     voxel_mm: float | None = None,
     max_points: int = 120_000,
     seed: int = 0,
+    coarse: bool = True,
 ) -> Registration:
     """Rigidly align ``test`` onto ``ref``; returns the 4x4 transform and its quality.
 
     ``voxel_mm`` is the coarse voxel size (default: 1/50 of the reference's
     bounding-box diagonal); the coarse ICP runs at voxel and voxel/2 (correspondences
     within 3 and 1.5 voxels), the fine one at voxel/4 and voxel/20 (0.75 and 0.3
-    voxel); fitness is evaluated at 0.75 voxel."""
+    voxel); fitness is evaluated at 0.75 voxel. ``coarse=False`` skips RANSAC (the
+    meshes are already roughly aligned, e.g. repeats aligned to another repeat)."""
     diag = float(np.linalg.norm(ref.bounds[1] - ref.bounds[0]))
     voxel = float(voxel_mm) if voxel_mm else diag / 50.0
     src = _point_cloud(test, max_points, seed)
@@ -169,10 +171,11 @@ def register(
 
     # Candidate starts: identity and FPFH + RANSAC. Each gets a coarse ICP; the better wins.
     starts: dict[str, np.ndarray] = {"identity": np.eye(4)}
-    try:
-        starts["ransac"] = _ransac(src, dst, voxel, seed)
-    except RuntimeError as exc:  # too few features on tiny inputs
-        warnings.append(f"RANSAC coarse alignment failed ({exc}); using the identity start")
+    if coarse:
+        try:
+            starts["ransac"] = _ransac(src, dst, voxel, seed)
+        except RuntimeError as exc:  # too few features on tiny inputs
+            warnings.append(f"RANSAC coarse alignment failed ({exc}); using the identity start")
     coarse_dist = 2.0 * voxel
     best_name, best_t, best_fit = "identity", np.eye(4), (-1.0, 0.0)
     for name, start in starts.items():

@@ -92,6 +92,20 @@ def medoid(meshes: list[trimesh.Trimesh], n_points: int = 4000, seed: int = 0) -
     return int(np.argmin(summed)), [float(s) for s in summed]
 
 
+def _row_iqr_p95(d: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Per row: IQR of the values and P95 of their absolute values, ignoring NaN
+    (vectorised for complete rows; ``np.nanpercentile`` loops over rows)."""
+    iqr = np.empty(len(d))
+    p95 = np.empty(len(d))
+    full = np.isfinite(d).all(axis=1)
+    for rows, pct in ((full, np.percentile), (~full, np.nanpercentile)):
+        if rows.any():
+            q = pct(d[rows], [25, 75], axis=1)
+            iqr[rows] = q[1] - q[0]
+            p95[rows] = pct(np.abs(d[rows]), 95, axis=1)
+    return iqr, p95
+
+
 def surface_repeatability(
     meshes: list[trimesh.Trimesh], align: bool = True, max_distance_mm: float = 10.0
 ) -> tuple[SurfaceRepeatability, list[trimesh.Trimesh]]:
@@ -112,7 +126,7 @@ def surface_repeatability(
         if i == idx or not align:
             regs.append(identity_registration())
             continue
-        r = register(m, ref)
+        r = register(m, ref, coarse=False)  # already roughly aligned to the first repeat
         m.apply_transform(r.transform)
         regs.append(r)
     origin = ref.bounds.mean(axis=0)
@@ -132,9 +146,7 @@ def surface_repeatability(
     if enough.any():
         de = d[enough]
         sd[enough] = np.nanstd(de, axis=1, ddof=1)
-        q = np.nanpercentile(de, [25, 75], axis=1)
-        iqr[enough] = q[1] - q[0]
-        p95[enough] = np.nanpercentile(np.abs(de), 95, axis=1)
+        iqr[enough], p95[enough] = _row_iqr_p95(de)
     pooled = d[finite]
     pooled_sd = float(np.std(pooled, ddof=1)) if len(pooled) > 1 else float("nan")
     result = SurfaceRepeatability(
