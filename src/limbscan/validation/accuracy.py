@@ -220,7 +220,11 @@ def compare_meshes(
     frame, cut_h, ref_m, test_roi = _ref_roi(ref, options, warnings)
     tol = 1e-6 * max(float(np.ptp(ref.vertices, axis=0).max()), 1.0)
     ref_mask = trimesh.transform_points(ref.vertices, frame)[:, 2] >= cut_h - tol
-    test_mask = trimesh.transform_points(aligned.vertices, frame)[:, 2] >= cut_h - tol
+    # The test ROI is the part above the same plane; when the whole reference is the ROI,
+    # the test's ROI is its whole part above the base (base-normal) or all of it.
+    whole_ref = ref_m is not None and ref_m.cap_area_cm2 == 0.0
+    test_cut = (0.0 if options.axis == "base-normal" else -np.inf) if whole_ref else cut_h - tol
+    test_mask = trimesh.transform_points(aligned.vertices, frame)[:, 2] >= test_cut
     if not test_mask.any():
         raise InputError(
             f"{test_name}: no part of the (aligned) test mesh lies in the reference's ROI "

@@ -74,6 +74,8 @@ ALIASES: dict[str, tuple[str, ...]] = {
 REQUIRED = ("mesh", "limb_model", "modality", "repeat")
 OK_STATUS = ("", "ok", "up to date", "done")
 ALPHA = 0.05
+CACHE_VERSION = 1
+"""Bump when the compare figures change, so cached per-scan results are recomputed."""
 
 
 @dataclass(frozen=True)
@@ -184,7 +186,8 @@ def _file_key(p: Path) -> list[Any]:
 
 def _signature(scan: StudyScan, ref: Path, options: CompareOptions) -> str:
     opts = asdict(options)
-    blob = json.dumps([_file_key(scan.mesh), _file_key(ref), opts], default=str, sort_keys=True)
+    key = [CACHE_VERSION, _file_key(scan.mesh), _file_key(ref), opts]
+    blob = json.dumps(key, default=str, sort_keys=True)
     return hashlib.sha256(blob.encode()).hexdigest()[:16]
 
 
