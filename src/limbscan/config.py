@@ -176,7 +176,7 @@ class SmoothConfig:
     """Holes bounded by at most this many edges are closed."""
     base_margin_mm: float = 1.0
     """Everything below this height above the marker plane is removed."""
-    refine_edge_mm: float | None = 0.5
+    refine_edge_mm: float | None = 0.75
     """Before smoothing, split edges longer than this (mm; midpoint subdivision, the
     surface does not move): the Laplacian's shrinkage grows with the square of the edge
     length. None keeps the dense mesh's tessellation."""
