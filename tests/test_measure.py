@@ -47,6 +47,18 @@ def poly_area(r: float, n: int = N) -> float:
     return 0.5 * n * r * r * math.sin(2 * math.pi / n)
 
 
+def concat(meshes: list[trimesh.Trimesh]) -> trimesh.Trimesh:
+    out = trimesh.util.concatenate(meshes)
+    assert isinstance(out, trimesh.Trimesh)
+    return out
+
+
+def reload(path: Path) -> trimesh.Trimesh:
+    out = trimesh.load(path, force="mesh")
+    assert isinstance(out, trimesh.Trimesh)
+    return out
+
+
 def rel(a: float, b: float) -> float:
     return abs(a / b - 1.0)
 
@@ -111,7 +123,7 @@ def test_annulus_and_two_legs_sections() -> None:
     outer = cylinder(50.0, 120.0)
     inner = cylinder(30.0, 120.0)
     inner.invert()
-    tube = trimesh.util.concatenate([outer, inner])
+    tube = concat([outer, inner])
     m = measure_mesh(tube, RoiSpec(length_mm=100.0), n_slices=5)
     ring = poly_area(50.0) - poly_area(30.0)
     assert rel(m.volume_ml * 1000, ring * 100.0) < 1e-9
@@ -121,7 +133,7 @@ def test_annulus_and_two_legs_sections() -> None:
     a = cylinder(20.0, 100.0)
     b = cylinder(20.0, 100.0)
     b.apply_translation([60.0, 0.0, 0.0])
-    legs = trimesh.util.concatenate([a, b])
+    legs = concat([a, b])
     m2 = measure_mesh(legs, RoiSpec(height_mm=10.0), n_slices=3)
     assert rel(m2.volume_ml * 1000, 2 * poly_area(20.0) * 90.0) < 1e-9
     assert m2.slices[0].width_ml_mm == pytest.approx(100.0, rel=1e-9)
@@ -130,8 +142,6 @@ def test_annulus_and_two_legs_sections() -> None:
 
 def test_principal_axis_matches_base_normal_on_rotated_mesh() -> None:
     base = trimesh.creation.cone(radius=50.0, height=250.0, sections=N)
-    top = trimesh.creation.cylinder(radius=5, height=1)  # not used: keeps shape simple
-    del top
     ref = measure_mesh(base, RoiSpec(length_mm=180.0), n_slices=6)
     rot = trimesh.transformations.rotation_matrix(1.1, [0.3, -0.5, 0.8], point=[5, 6, 7])
     moved = base.copy()
@@ -260,7 +270,7 @@ def test_exports_reload_to_same_volume(suffix: str, tmp_path: Path) -> None:
     roi = cut_roi_axial(cylinder(), RoiSpec(length_mm=150.0)).mesh
     path = tmp_path / f"roi.{suffix}"
     roi.export(path)
-    back = trimesh.load(path, force="mesh")
+    back = reload(path)
     assert back.is_watertight
     assert rel(back.volume, roi.volume) < 1e-6  # STL stores float32
 
@@ -292,7 +302,7 @@ def test_cli_table_and_json(tmp_path: Path, capsys: pytest.CaptureFixture[str]) 
     doc = json.loads(out_json.read_text())
     assert len(doc["slices"]) == 5
     assert rel(doc["volume_ml"] * 1000, poly_area(50.0) * 150.0) < 1e-6
-    assert rel(trimesh.load(roi_mesh, force="mesh").volume, doc["volume_ml"] * 1000) < 1e-6
+    assert rel(reload(roi_mesh).volume, doc["volume_ml"] * 1000) < 1e-6
 
 
 def test_cli_mesh_with_holes(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:

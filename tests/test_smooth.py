@@ -59,7 +59,6 @@ def raw_dense_mesh() -> trimesh.Trimesh:
     """Limb + base plate + floating fragment + a small hole, as a raw dense mesh."""
     limb = revolved_limb()
     centres = limb.triangles_center
-    hole = np.linalg.norm(centres - [45.0 - 10.0 * 0.0, 0.0, 60.0], axis=1)
     # remove a few faces on the side wall at z ~ 60 (phi ~ 0): a small hole
     r_at = 45.0 + (35.0 - 45.0) * 60.0 / 120.0
     hole = np.linalg.norm(centres - [r_at, 0.0, 60.0], axis=1) < 3.5
@@ -69,7 +68,9 @@ def raw_dense_mesh() -> trimesh.Trimesh:
     plate.apply_translation([0.0, 0.0, -1.5])  # z from -3.5 to 0.5: below the margin
     fragment = trimesh.creation.icosphere(subdivisions=1, radius=3.0)
     fragment.apply_translation([80.0, 0.0, 40.0])
-    return trimesh.util.concatenate([limb, plate, fragment])
+    out = trimesh.util.concatenate([limb, plate, fragment])
+    assert isinstance(out, trimesh.Trimesh)
+    return out
 
 
 def test_smooth_limb_removes_base_fragments_and_closes(tmp_path: Path) -> None:
@@ -119,6 +120,25 @@ def test_refining_first_makes_the_shrinkage_negligible() -> None:
     pf = slice_perimeters(fine, heights)
     for a, c, f in zip(before.slices, pc, pf, strict=True):
         assert abs(f.perimeter_mm / a.perimeter_mm - 1) < abs(c.perimeter_mm / a.perimeter_mm - 1) / 4
+
+
+def test_open_ragged_bottom_is_cut_flat_and_capped() -> None:
+    """A dense mesh that stops short of the base (open, ragged rim up to z = 10)."""
+    limb = revolved_limb()
+    c = limb.triangles_center
+    phi = np.arctan2(c[:, 1], c[:, 0])
+    ragged = c[:, 2] < 6.0 + 4.0 * np.sin(3 * phi)  # rim between z = 2 and 10
+    limb.update_faces(~ragged)
+    limb.remove_unreferenced_vertices()
+    # (an opening of fewer than max_hole_edges edges would be patched by the hole filler)
+    res = smooth_limb(limb, SmoothConfig(refine_edge_mm=None, iterations=0, max_hole_edges=50))
+    assert res.mesh.is_watertight
+    rim_top = res.report["open_bottom_up_to_mm"]
+    assert 9.0 < rim_top <= 12.0
+    assert res.mesh.vertices[:, 2].min() > rim_top
+    cut = res.report["above_base"]["cut_height_mm"]
+    ref = measure_mesh(revolved_limb(), RoiSpec(height_mm=cut)).volume_ml
+    assert res.mesh.volume / 1000.0 == pytest.approx(ref, rel=1e-9)
 
 
 def test_smooth_fails_when_nothing_above_base() -> None:
@@ -192,10 +212,12 @@ def test_smooth_and_measure_stages_through_runner(tmp_path: Path) -> None:
     limb_vol = smoothed.volume
     for name in ("limb.ply", "limb.stl", "limb.obj"):
         back = trimesh.load(scan.result_file(name), force="mesh")
+        assert isinstance(back, trimesh.Trimesh)
         assert back.is_watertight, name
         assert back.volume == pytest.approx(limb_vol, rel=1e-6), name
     for name in ("limb_roi.ply", "limb_roi.stl"):
         back = trimesh.load(scan.result_file(name), force="mesh")
+        assert isinstance(back, trimesh.Trimesh)
         assert back.is_watertight, name
         assert back.volume / 1000.0 == pytest.approx(doc["volume_ml"], rel=1e-6), name
     assert read_json(scan.result_file("measurements.json"))["volume_ml"] == doc["volume_ml"]

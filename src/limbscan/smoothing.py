@@ -96,10 +96,11 @@ def remove_small_components(mesh: trimesh.Trimesh, min_fraction: float) -> trime
     return _from_meshset(ms)
 
 
-def refine(mesh: trimesh.Trimesh, max_edge_mm: float, max_iterations: int = 3
+def refine(mesh: trimesh.Trimesh, max_edge_mm: float, max_iterations: int = 2
            ) -> trimesh.Trimesh:
     """Midpoint subdivision of the edges longer than ``max_edge_mm`` (the surface is
-    unchanged; each pass halves them)."""
+    unchanged; each pass halves them; at most ``max_iterations`` passes, i.e. 16x the
+    faces)."""
     import pymeshlab
 
     ms = _meshset(mesh)
@@ -121,6 +122,20 @@ def laplacian_surface_preserving(mesh: trimesh.Trimesh, iterations: int, angle_d
     ms.apply_coord_laplacian_smoothing_surface_preserving(
         angledeg=float(angle_deg), iterations=int(iterations), selection=True)
     return _from_meshset(ms)
+
+
+def _ragged_bottom(mesh: trimesh.Trimesh, cut_h: float) -> float | None:
+    """Highest point of the open boundary loops in the lowest quarter of the limb that
+    do not lie in the cut plane (None when every such loop is the flat cut rim)."""
+    loops, _ = boundary_loops(mesh)
+    z = mesh.vertices[:, 2]
+    zmin, zmax = float(z.min()), float(z.max())
+    tol = 1e-6 * max(1.0, zmax - zmin)
+    low = [lp for lp in loops if float(z[lp].min()) <= zmin + 0.25 * (zmax - zmin)]
+    ragged = [lp for lp in low if float(np.ptp(z[lp])) > tol or abs(float(z[lp[0]]) - cut_h) > tol]
+    if not ragged:
+        return None
+    return max(float(z[lp].max()) for lp in ragged)
 
 
 def smooth_limb(raw: trimesh.Trimesh, config: SmoothConfig) -> SmoothResult:
@@ -146,6 +161,17 @@ def smooth_limb(raw: trimesh.Trimesh, config: SmoothConfig) -> SmoothResult:
     if len(mesh.faces) == 0:
         raise StageError("smooth", "nothing is left above the base after removing small pieces",
                          "lower smooth.min_component_fraction or check the dense mesh")
+    # A dense mesh that stops short of the base ends in an open, ragged rim: cut the
+    # limb flat just above the rim's highest point so that it can be capped.
+    rim_top = _ragged_bottom(mesh, cut_h)
+    if rim_top is not None:
+        edge = float(np.median(mesh.edges_unique_length))
+        log.warning("the dense mesh is open at its bottom up to z = %.1f mm (not down to "
+                    "the base); the limb is cut flat there", rim_top)
+        mesh, _ = close_below(mesh, rim_top + 0.5 * edge, require_closed=False, cap=False)
+        mesh = remove_small_components(mesh, config.min_component_fraction)
+        cut_h = float(mesh.vertices[:, 2].min())
+        report["open_bottom_up_to_mm"] = rim_top
     timings["cut_s"] = time.perf_counter() - t
     report["above_base"] = _mesh_stats(mesh) | {"cut_height_mm": cut_h}
 
