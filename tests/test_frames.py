@@ -235,3 +235,22 @@ def test_fewer_sharp_frames_than_min(video_scan: Path, tmp_path: Path,
     (folder / "scan.yaml").write_text(scan_yaml_text(SCENE) +
                                       "config:\n  frames:\n    min_frames: 40\n")
     _expect_error(folder, tmp_path, capsys, "video.mp4", "min_frames=40")
+
+
+@pytest.mark.slow
+def test_synth_scan_never_keeps_blurred_frames(synth_scan, tmp_path: Path) -> None:  # type: ignore[no-untyped-def]
+    """On a real `limbscan synth` ci scan: no frame the generator blurred is kept while a
+    sharp frame lies within its window."""
+    folder = synth_scan("tt-conical", "ci", 0)
+    cams = json.loads((folder / "ground_truth" / "cameras.json").read_text())
+    blurred = {f["index"] for f in cams["frames"] if f.get("blurred", False)}
+    assert blurred, "the ci preset blurs some frames"
+    work = tmp_path / "work"
+    assert _run(folder, work) == 0
+    report = json.loads((work / "01_frames" / "report.json").read_text())
+    kept, half = report["selected_indices"], report["window_frames"] // 2
+    n = report["decoded"]
+    bad = [i for i in kept if i in blurred
+           and any(j not in blurred for j in range(max(0, i - half), min(n, i + half + 1)))]
+    assert not bad
+    assert len(kept) >= 20

@@ -185,34 +185,37 @@ def marker_prior(corners: list[np.ndarray], K: np.ndarray, dist: np.ndarray, siz
     n = np.median(np.asarray(normals), axis=0)
     n /= np.linalg.norm(n)
     p0 = np.median(np.asarray(centres), axis=0)
-    # Back-project every marker corner onto the base plane (camera frame, mm).
+    # Back-project every marker corner onto the base plane (camera frame, mm); the plane
+    # is refined so that every marker comes out as a square of its printed size.
     und = cv2.undistortPoints(pts.reshape(-1, 1, 2), K, dist).reshape(-1, 2)
     rays = np.column_stack([und, np.ones(len(und))])
-    denom = rays @ n
-    if np.any(np.abs(denom) < 1e-6):
+    plane = fit_marker_plane(rays, n, float(p0 @ n), size_mm)
+    if plane is None:
         return prior
-    depth = (p0 @ n) / denom
-    if np.any(depth <= 0):
+    n, dist_plane = plane
+    P = rays * (dist_plane / (rays @ n))[:, None]
+    up = n if float(n @ -P.mean(axis=0)) > 0 else -n  # toward the camera side of the plane
+    basis = _plane_basis(up)
+    origin = P.mean(axis=0)
+    q = (P - origin) @ basis[:, :2]
+    q_centres = q.reshape(-1, 4, 2).mean(axis=1)
+    # The markers surround the object: its centre is the centre of the ring(s) they lie
+    # on, found even from the part of the rings a view shows.
+    c2 = ring_centre(q_centres)
+    if c2 is None:
         return prior
-    P = rays * depth[:, None]
-    centre = P.mean(axis=0)
-    radial = P - centre
-    # Markers seen on one side only (a thin strip) do not say where the base's centre is:
-    # then the marker outline is still object, but there is no prism and no column.
-    spread = np.linalg.svd(radial, compute_uv=False)
-    if len(corners) < 4 or spread[1] < 0.35 * spread[0]:
-        return prior
-    foot = centre + radial * (1.0 + margin)
-    up = n if float(n @ -centre) > 0 else -n  # toward the camera side of the plane
+    centre = origin + basis[:, :2] @ c2
+    d_corners = np.linalg.norm(q - c2, axis=1)
+    d_centres = np.linalg.norm(q_centres - c2, axis=1)
+    r_foot = (1.0 + margin) * float(d_corners.max())
+    angles = np.linspace(0, 2 * np.pi, 24, endpoint=False)
+    ring = np.column_stack([np.cos(angles), np.sin(angles)]) @ basis[:, :2].T
+    foot = centre + r_foot * ring
     top = foot + up * max_height_mm
     prism = np.concatenate([foot, top])
-    basis = _plane_basis(up)
-    r_col = 0.05 * float(np.linalg.norm(radial, axis=1).max())
-    column = np.asarray([
-        centre + r_col * (np.cos(a) * basis[:, 0] + np.sin(a) * basis[:, 1]) + up * z
-        for a in np.linspace(0, 2 * np.pi, 8, endpoint=False)
-        for z in (2.0, 0.12 * max_height_mm)
-    ])
+    r_col = 0.15 * float(d_centres.min())
+    column = np.concatenate([centre + r_col * ring[::3] + up * z
+                             for z in (2.0, 0.12 * max_height_mm)])
     ok_prism = prism[:, 2] > 1.0
     if not np.all(ok_prism):
         prism = _clip_front(foot, top)
@@ -224,6 +227,98 @@ def marker_prior(corners: list[np.ndarray], K: np.ndarray, dist: np.ndarray, siz
         prior.column = np.round(cv2.convexHull(col.astype(np.float32)).reshape(-1, 2)).astype(
             np.int32)
     return prior
+
+
+def _plane_points(params: np.ndarray, rays: np.ndarray) -> np.ndarray | None:
+    theta, phi, d = params
+    n = np.array([np.sin(theta) * np.cos(phi), np.sin(theta) * np.sin(phi), np.cos(theta)])
+    denom = rays @ n
+    if np.any(np.abs(denom) < 1e-9):
+        return None
+    return rays * (d / denom)[:, None]
+
+
+def fit_marker_plane(rays: np.ndarray, n0: np.ndarray, d0: float, size_mm: float
+                     ) -> tuple[np.ndarray, float] | None:
+    """Plane ``n.X = d`` (camera frame) on which the markers' corner rays (4 per marker)
+    give squares of side ``size_mm``; starts from ``(n0, d0)``."""
+    from scipy.optimize import least_squares
+
+    if d0 < 0:
+        n0, d0 = -n0, -d0
+    theta0 = float(np.arccos(np.clip(n0[2], -1.0, 1.0)))
+    phi0 = float(np.arctan2(n0[1], n0[0]))
+    diag = size_mm * np.sqrt(2.0)
+
+    def residuals(params: np.ndarray) -> np.ndarray:
+        P = _plane_points(params, rays)
+        if P is None:
+            return np.full(len(rays) // 4 * 6, 1e3)
+        Q = P.reshape(-1, 4, 3)
+        sides = np.linalg.norm(Q - np.roll(Q, -1, axis=1), axis=2) - size_mm
+        diags = np.linalg.norm(Q[:, :2] - Q[:, 2:], axis=2) - diag
+        return np.concatenate([sides.ravel(), diags.ravel()]) / size_mm
+
+    fit = least_squares(residuals, np.array([theta0, phi0, d0]), loss="soft_l1", f_scale=0.05)
+    theta, phi, d = fit.x
+    n = np.array([np.sin(theta) * np.cos(phi), np.sin(theta) * np.sin(phi), np.cos(theta)])
+    P = _plane_points(fit.x, rays)
+    if not fit.success or d <= 0 or P is None or np.any(P[:, 2] <= 0):
+        return None
+    return n, float(d)
+
+
+def _ring_costs(D: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """For rows of distances: the least within-ring sum of squares with one ring or two
+    (split at any position, at least two points each), and the split used (0: one ring)."""
+    Ds = np.sort(D, axis=1)
+    n = Ds.shape[1]
+    c1 = np.cumsum(Ds, axis=1)
+    c2 = np.cumsum(Ds ** 2, axis=1)
+    total = c2[:, -1] - c1[:, -1] ** 2 / n
+    best, split = total.copy(), np.zeros(len(D), int)
+    for k in range(2, n - 1):
+        left = c2[:, k - 1] - c1[:, k - 1] ** 2 / k
+        right = (c2[:, -1] - c2[:, k - 1]) - (c1[:, -1] - c1[:, k - 1]) ** 2 / (n - k)
+        cost = left + right
+        better = cost < best * 0.5  # a second ring must explain much more
+        best = np.where(better, cost, best)
+        split = np.where(better, k, split)
+    return best, split
+
+
+def ring_centre(points: np.ndarray) -> np.ndarray | None:
+    """Centre of one ring, or of two concentric rings, of 2-D points, from any arc of them
+    (None when the points do not outline rings): a grid search over centres scoring the
+    spread of the distances within the ring(s), refined by a linear least-squares fit."""
+    if len(points) < 3:
+        return None
+    lo, hi = points.min(axis=0), points.max(axis=0)
+    extent = float((hi - lo).max())
+    if extent <= 0:
+        return None
+    mid = (lo + hi) / 2
+    g = np.linspace(-1.5 * extent, 1.5 * extent, 61)
+    C = np.stack(np.meshgrid(mid[0] + g, mid[1] + g), axis=-1).reshape(-1, 2)
+    D = np.linalg.norm(points[None] - C[:, None], axis=2)
+    cost, split = _ring_costs(D)
+    cost = cost / np.maximum(D.mean(axis=1), 1e-9) ** 2
+    i = int(np.argmin(cost))
+    c = C[i]
+    b = (points ** 2).sum(axis=1)
+    labels = np.zeros(len(points), int)
+    for _ in range(3):
+        d = np.linalg.norm(points - c, axis=1)
+        if split[i] > 0:
+            labels = (d > np.sort(d)[split[i] - 1]).astype(int)
+        A = np.column_stack([2 * points, np.eye(labels.max() + 1)[labels]])
+        c = np.linalg.lstsq(A, b, rcond=None)[0][:2]
+    d = np.linalg.norm(points - c, axis=1)
+    radii = np.array([d[labels == k].mean() for k in range(labels.max() + 1)])
+    resid = float(np.sqrt(np.mean((d - radii[labels]) ** 2)))
+    if not np.all(np.isfinite(c)) or resid > 0.06 * radii.mean() or radii.max() > 2.5 * extent:
+        return None
+    return np.asarray(c)
 
 
 def _plane_basis(n: np.ndarray) -> np.ndarray:
@@ -418,7 +513,8 @@ def segment_frame(image: np.ndarray, cfg: MasksConfig, prior: MarkerPrior | None
             if base_c is not None:
                 init[base_c > 0] = cv2.GC_PR_FGD
             if prior is not None and prior.column is not None:
-                init[_polygon_mask((ch, cw), prior.column - shift) > 0] = cv2.GC_PR_FGD
+                # The markers surround the object: the column over their centre is on it.
+                init[_polygon_mask((ch, cw), prior.column - shift) > 0] = cv2.GC_FGD
             init[quads_c > 0] = cv2.GC_FGD
         m = grabcut_mask(crop, init, cfg.grabcut_size, cfg.grabcut_iterations)
         m = cv2.bitwise_and(m, roi_c)
