@@ -1,11 +1,10 @@
-"""Removing the marker base from the object masks by plane-induced parallax.
+"""Limb silhouettes without the marker base.
 
-The object masks cover the limb *and* the marker base; seen from above, the
-base's silhouette covers everything standing on it, so it cannot carve the
-space around the limb. Points on the marker plane (z = 0) map between two views
-by the plane's homography; a neighbour view warped by it therefore agrees with
-the view on the base (no parallax) and disagrees on the limb (parallax grows with
-the height above the plane). Mask pixels where most neighbours agree are base.
+The object masks cover the limb *and* the marker base. Seen from above, the
+base's silhouette covers everything standing on it, so it cannot carve the space
+around the limb. The limb's own silhouette in every carving view is therefore
+rebuilt from the reconstructed limb points (consistent depths above the marker
+plane): projected, grown, closed, hole-filled and kept inside the object mask.
 """
 
 from __future__ import annotations
@@ -14,63 +13,57 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
-from limbscan.dense.views import FloatArray, View
+from limbscan.dense.filter import pixel_index
+from limbscan.dense.views import F32, View
 
 
-def plane_homography(v: View, z: float = 0.0) -> FloatArray:
-    """Homography from plane coordinates (x, y, 1) at height z to the view's pixels."""
-    M = v.K @ np.hstack([v.R, v.t.reshape(3, 1)])
-    H = np.stack([M[:, 0], M[:, 1], M[:, 2] * z + M[:, 3]], axis=1)
-    return np.asarray(H, dtype=np.float64)
-
-
-def _zncc(a: NDArray[np.float32], b: NDArray[np.float32], win: int
-          ) -> tuple[NDArray[np.float32], NDArray[np.float32], NDArray[np.float32]]:
-    def box(x: NDArray[np.float32]) -> NDArray[np.float32]:
-        out = np.asarray(cv2.blur(x, (win, win)), dtype=np.float32)
-        return out
-
-    ma, mb = box(a), box(b)
-    va = np.maximum(box(a * a) - ma * ma, 0)
-    vb = np.maximum(box(b * b) - mb * mb, 0)
-    cov = box(a * b) - ma * mb
-    ncc = cov / np.sqrt(np.maximum(va * vb, 1e-6))
-    return ncc, np.sqrt(np.minimum(va, vb)), np.abs(ma - mb)
-
-
-def limb_mask(view: View, neighbours: list[View], win: int = 7, ncc_min: float = 0.6,
-              flat_std: float = 4.0, flat_diff: float = 10.0) -> NDArray[np.bool_]:
-    """The view's mask without the pixels that lie on the marker plane."""
-    grey = view.grey().astype(np.float32)
-    w, h = view.size
-    Ha = plane_homography(view)
-    votes = np.zeros(grey.shape, np.int32)
-    valid = np.zeros(grey.shape, np.int32)
-    for nb in neighbours:
-        H = plane_homography(nb) @ np.linalg.inv(Ha)  # view pixel -> neighbour pixel
-        warped = np.asarray(cv2.warpPerspective(nb.grey().astype(np.float32), H, (w, h),
-                                                flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
-                                                borderMode=cv2.BORDER_CONSTANT, borderValue=-1.0),
-                            dtype=np.float32)
-        inside = cv2.erode((warped >= 0).astype(np.uint8), np.ones((win, win), np.uint8)) > 0
-        # Exposure differs between frames: compare after matching the means locally.
-        ncc, std, diff = _zncc(grey, warped, win)
-        agree = (ncc > ncc_min) | ((std < flat_std) & (diff < flat_diff))
-        votes += agree & inside
-        valid += inside
-    plane = (valid > 0) & (votes * 2 >= np.maximum(valid, 1))
-    limb = view.mask & ~plane
-    limb_u8 = cv2.morphologyEx(limb.astype(np.uint8), cv2.MORPH_OPEN, np.ones((3, 3), np.uint8))
-    n, labels, stats, _ = cv2.connectedComponentsWithStats(limb_u8, connectivity=8)
-    if n <= 1:
-        return np.zeros_like(view.mask)
-    areas = stats[1:, cv2.CC_STAT_AREA]
-    keep = 1 + np.flatnonzero(areas >= max(0.1 * areas.max(), 50))
-    limb = np.isin(labels, keep)
-    # Fill holes (limb pixels that agreed with the plane by chance).
-    filled = limb.astype(np.uint8).copy()
-    ff = np.zeros((h + 2, w + 2), np.uint8)
-    bg = (filled == 0).astype(np.uint8)
+def fill_holes(mask: NDArray[np.bool_]) -> NDArray[np.bool_]:
+    """The mask with every background region not connected to the image border filled."""
+    h, w = mask.shape
+    bg = np.ones((h + 2, w + 2), np.uint8)
+    bg[1:-1, 1:-1] = (~mask).astype(np.uint8)
+    ff = np.zeros((h + 4, w + 4), np.uint8)
     cv2.floodFill(bg, ff, (0, 0), 2)
-    filled[bg == 1] = 1
-    return (filled > 0) & view.mask
+    return np.asarray(mask | (bg[1:-1, 1:-1] == 1))
+
+
+def limb_silhouette(view: View, limb_points: F32, grow_px: int = 2, close_px: int = 9
+                    ) -> NDArray[np.bool_]:
+    """The view's limb silhouette from reconstructed limb points (3 x N), inside its object mask."""
+    w, h = view.size
+    u, v, z = view.project(limb_points)
+    flat, inside = pixel_index(u, v, w, h)
+    hit = np.zeros(h * w, np.uint8)
+    hit[flat[inside & (z > 0)]] = 1
+    m = hit.reshape(h, w)
+    if grow_px > 0:
+        m = cv2.dilate(m, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * grow_px + 1,) * 2))
+    if close_px > 0:
+        m = cv2.morphologyEx(m, cv2.MORPH_CLOSE,
+                             cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (close_px, close_px)))
+    return fill_holes(m > 0) & view.mask
+
+
+def main_cluster(points: F32, cell_mm: float = 2.0, min_count: int = 3) -> F32:
+    """The points (3 x N) of the largest 26-connected cluster of dense ``cell_mm`` cells.
+
+    Drops sparse outliers and detached noise (e.g. on the base) before the limb
+    points define the silhouettes and the fusion box.
+    """
+    from scipy import ndimage
+
+    if points.shape[1] == 0:
+        return points
+    lo = points.min(axis=1)
+    cell = np.floor((points - lo[:, None]) / cell_mm).astype(np.int64)
+    dims = cell.max(axis=1) + 1
+    flat = np.ravel_multi_index((cell[0], cell[1], cell[2]), tuple(int(d) for d in dims))
+    counts = np.bincount(flat, minlength=int(np.prod(dims)))
+    occupied = (counts >= min_count).reshape(tuple(int(d) for d in dims))
+    labels, n = ndimage.label(occupied, structure=np.ones((3, 3, 3), bool))
+    if n == 0:
+        return points[:, :0]
+    sizes = np.bincount(labels.ravel())[1:]
+    best = 1 + int(np.argmax(sizes))
+    keep = labels.ravel()[flat] == best
+    return np.ascontiguousarray(points[:, keep])

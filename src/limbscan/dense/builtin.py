@@ -18,12 +18,14 @@ import numpy as np
 import trimesh
 from numpy.typing import NDArray
 
+from limbscan.dense.base import limb_silhouette, main_cluster
 from limbscan.dense.filter import consistency_filter
 from limbscan.dense.fusion import (
     Box,
     Silhouettes,
+    bounding_box,
     extract_mesh,
-    hull_box,
+    hull_points,
     integrate,
     largest_component,
     make_band,
@@ -49,7 +51,9 @@ class BuiltinParams:
     band_in_mm: float = 12.0
     silhouette_margin_px: float = 1.0
     z_min_mm: float = -2.0
+    limb_above_mm: float = 8.0
     search_radius_mm: float = 300.0
+    object_radius_mm: float = 200.0
     search_height_mm: float = 600.0
     min_agree: int = 2
     consistency_abs_mm: float = 1.0
@@ -99,41 +103,45 @@ def reconstruct(views: list[View], params: BuiltinParams | None = None) -> Dense
     usable = [v for v in views if v.mask.any()]
     target0 = look_at_point(usable)
     carve_idx = select_references(usable, p.carve_views, target0)
-    sil = Silhouettes.from_views([usable[i] for i in carve_idx], p.silhouette_margin_px)
+    carve = [usable[i] for i in carve_idx]
+    sil_obj = Silhouettes.from_views(carve, p.silhouette_margin_px)
     r = p.search_radius_mm
     search = Box(np.array([target0[0] - r, target0[1] - r, p.z_min_mm]),
                  np.array([target0[0] + r, target0[1] + r, p.z_min_mm + p.search_height_mm]))
     coarse = max(4.0, (2 * r) / 80.0)
-    box0 = hull_box(sil, search, coarse, z_cut=p.z_min_mm + 5.0, pad=2 * coarse)
-    if not np.all(box0.hi > box0.lo):
+    pts0 = hull_points(sil_obj, search, coarse)
+    if pts0.shape[1] == 0:
         raise StageError("dense", "the object masks do not intersect in 3-D (empty silhouette hull)",
                          "check that the masks cover the limb and the poses are in the marker frame")
-    # Refine the box at a finer step inside the coarse one.
-    fine = min(coarse, 2 * p.voxel_mm)
-    box = hull_box(sil, box0, fine, z_cut=p.z_min_mm + 5.0, pad=fine + 3 * p.voxel_mm)
-    box = Box(np.array([box.lo[0], box.lo[1], p.z_min_mm]), box.hi)
-    band = make_band(sil, box, p.voxel_mm, p.band_in_mm)
+    # The object hull (limb + base) bounds the depth search.
+    box0 = bounding_box(pts0, coarse, p.z_min_mm)
+    pts1 = hull_points(sil_obj, box0, coarse / 2)
+    hull_sample = pts1 if pts1.shape[1] else pts0
     times["hull_s"] = time.perf_counter() - t0
-    log.info("dense: box %s..%s mm, %d blocks, %d voxels", np.round(box.lo, 1), np.round(box.hi, 1),
-             len(band.blocks), band.points.shape[1])
 
     # ---- depth maps
     t1 = time.perf_counter()
-    target = 0.5 * (box.lo + box.hi)
+    target = 0.5 * (box0.lo + box0.hi)
     refs = select_references(usable, p.num_views, target)
     pairs = select_pairs(usable, refs, target, per_ref=p.pairs_per_view)
     if not pairs:
         raise StageError("dense", f"no stereo pairs among {len(usable)} views",
                          "the views need neighbours 6-30 degrees apart around the limb")
-    sample = np.ascontiguousarray(band.points[:, :: max(1, band.points.shape[1] // 20000)])
     depths: list[DepthMap] = []
     for pair in progress(pairs, "depth maps"):
         ref = usable[pair.ref]
-        _, _, z = ref.project(sample)
-        z = z[z > 0]
-        if len(z) == 0:
+        u, v, z = ref.project(hull_sample)
+        w, h = ref.size
+        seen = (z > 0) & (u >= 0) & (v >= 0) & (u < w) & (v < h)
+        if not seen.any():
             continue
-        dm = compute_depth(ref, usable[pair.src], (float(z.min()), float(z.max())), p.stereo)
+        # The base's silhouette cone can reach the cameras: keep to the object's radius.
+        zt = float(ref.project(target0.astype(np.float32).reshape(3, 1))[2][0])
+        z_lo = max(float(z[seen].min()), zt - p.object_radius_mm, 0.2 * zt)
+        z_hi = min(float(z[seen].max()), zt + p.object_radius_mm)
+        if z_hi <= z_lo:
+            continue
+        dm = compute_depth(ref, usable[pair.src], (z_lo, z_hi), p.stereo)
         if dm is not None:
             depths.append(dm)
     times["depth_s"] = time.perf_counter() - t1
@@ -156,18 +164,41 @@ def reconstruct(views: list[View], params: BuiltinParams | None = None) -> Dense
         kept = []
     times["filter_s"] = time.perf_counter() - t2
 
-    # ---- fusion
+    # ---- limb silhouettes (the object masks also cover the base) and the fusion band
     t3 = time.perf_counter()
+    cloud = [d.points()[0] for d in depths]
+    all_pts = np.concatenate(cloud, axis=1) if cloud else np.zeros((3, 0), np.float32)
+    limb_pts = main_cluster(np.ascontiguousarray(all_pts[:, all_pts[2] > p.limb_above_mm]))
+    if limb_pts.shape[1] < 100:
+        raise StageError("dense", f"only {limb_pts.shape[1]} consistent depths above the base",
+                         "check the masks (they must cover the limb) and the camera poses")
+    limb_masks = [limb_silhouette(v, limb_pts) for v in carve]
+    sil = sil_obj.with_upper(limb_masks, p.limb_above_mm + 3.0)
+    lo_q = np.percentile(limb_pts, 0.2, axis=1)
+    hi_q = np.percentile(limb_pts, 99.8, axis=1)
+    pad = p.band_in_mm / 2 + 4 * p.voxel_mm
+    box = Box(np.array([lo_q[0] - pad, lo_q[1] - pad, p.z_min_mm]),
+              np.array([hi_q[0] + pad, hi_q[1] + pad, hi_q[2] + pad]))
+    band = make_band(sil, box, p.voxel_mm, p.band_in_mm)
+    times["band_s"] = time.perf_counter() - t3
+    log.info("dense: box %s..%s mm, %d blocks, %d voxels", np.round(box.lo, 1), np.round(box.hi, 1),
+             len(band.blocks), band.points.shape[1])
+
+    # ---- fusion
+    t4 = time.perf_counter()
     trunc = p.trunc_voxels * p.voxel_mm
     tsdf, weight = integrate(band, depths, trunc)
     hull_d = sil.distance(band.points, cutoff=trunc)
     box_d = box.distance(band.points)
     fused = np.where(weight > 0, tsdf, np.minimum(hull_d, trunc)).astype(np.float32)
     sdf = np.maximum(np.maximum(fused, hull_d), box_d)
+    # Nothing is carved deeper than the band: keeps the surface closed inside the volume.
+    deep = (hull_d < -p.band_in_mm) & (band.points[2] > sil.z_split)
+    sdf[deep] = np.minimum(sdf[deep], -p.voxel_mm)
     sdf[~np.isfinite(sdf)] = trunc
     # Exact zeros at voxel centres make degenerate marching-cubes triangles.
     sdf[np.abs(sdf) < 1e-4 * p.voxel_mm] = 1e-4 * p.voxel_mm
-    times["fusion_s"] = time.perf_counter() - t3
+    times["fusion_s"] = time.perf_counter() - t4
     t4 = time.perf_counter()
     mesh = largest_component(extract_mesh(band, sdf))
     times["mesh_s"] = time.perf_counter() - t4

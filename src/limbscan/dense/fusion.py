@@ -38,21 +38,32 @@ BLOCK = 8  # voxels per block side (Open3D block resolution)
 
 @dataclass
 class Silhouettes:
-    """Per-view signed pixel distance to the mask outline (positive outside)."""
+    """Per-view signed pixel distance to the mask outline (positive outside).
+
+    With ``upper`` set, points above ``z_split`` use the ``upper`` distances (the limb
+    silhouettes) and the others the object masks' (limb + base).
+    """
 
     views: list[View]
     sdf_px: list[NDArray[np.float32]]
     margin_px: float
+    upper: list[NDArray[np.float32]] | None = None
+    z_split: float = 0.0
+
+    @staticmethod
+    def signed_distance(mask: NDArray[np.bool_]) -> NDArray[np.float32]:
+        m = mask.astype(np.uint8)
+        outside = cv2.distanceTransform(1 - m, cv2.DIST_L2, 5)
+        inside = cv2.distanceTransform(m, cv2.DIST_L2, 5)
+        return np.asarray(outside - inside, dtype=np.float32)
 
     @classmethod
     def from_views(cls, views: list[View], margin_px: float) -> Silhouettes:
-        sdfs = []
-        for v in views:
-            m = v.mask.astype(np.uint8)
-            outside = cv2.distanceTransform(1 - m, cv2.DIST_L2, 5)
-            inside = cv2.distanceTransform(m, cv2.DIST_L2, 5)
-            sdfs.append((outside - inside).astype(np.float32))
-        return cls(views, sdfs, margin_px)
+        return cls(views, [cls.signed_distance(v.mask) for v in views], margin_px)
+
+    def with_upper(self, masks: list[NDArray[np.bool_]], z_split: float) -> Silhouettes:
+        return Silhouettes(self.views, self.sdf_px, self.margin_px,
+                           [self.signed_distance(m) for m in masks], z_split)
 
     def distance(self, pts: F32, min_views: int = 3, cutoff: float = np.inf) -> NDArray[np.float32]:
         """Silhouette signed distance (mm) of world points (3 x N); +inf where too few views see them.
@@ -75,7 +86,10 @@ class Silhouettes:
             u, vv, z = v.project(sub)
             flat, ok = pixel_index(u, vv, w, h)
             ok &= z > 1e-3
-            d_mm = (sdf.reshape(-1)[flat] - np.float32(self.margin_px)) * (z * np.float32(1.0 / v.K[0, 0]))
+            d_px = sdf.reshape(-1)[flat]
+            if self.upper is not None:
+                d_px = np.where(sub[2] > self.z_split, self.upper[k].reshape(-1)[flat], d_px)
+            d_mm = (d_px - np.float32(self.margin_px)) * (z * np.float32(1.0 / v.K[0, 0]))
             best[active] = np.maximum(best[active], np.where(ok, d_mm, -np.inf))
             seen[active] += ok
         far = best > cutoff
@@ -103,17 +117,16 @@ def grid_points(lo: FloatArray, hi: FloatArray, step: float) -> F32:
     return np.stack([a.ravel() for a in g])
 
 
-def hull_box(sil: Silhouettes, search: Box, step: float, z_cut: float, pad: float) -> Box:
-    """Bounding box of the silhouette hull: xy from its part above ``z_cut`` (drops the base)."""
+def hull_points(sil: Silhouettes, search: Box, step: float) -> F32:
+    """Grid points (3 x N, spacing ``step``) inside the silhouette hull."""
     pts = grid_points(search.lo, search.hi, step)
     inside = sil.distance(pts, cutoff=step) <= 0
-    if not inside.any():
-        return Box(search.lo, search.lo)
-    p = pts[:, inside]
-    above = p[:, p[2] > z_cut]
-    ref = above if above.shape[1] else p
-    lo = np.array([ref[0].min() - pad, ref[1].min() - pad, search.lo[2]], dtype=np.float64)
-    hi = np.array([ref[0].max() + pad, ref[1].max() + pad, p[2].max() + pad], dtype=np.float64)
+    return np.ascontiguousarray(pts[:, inside])
+
+
+def bounding_box(pts: F32, pad: float, z_lo: float) -> Box:
+    lo = np.array([pts[0].min() - pad, pts[1].min() - pad, z_lo], dtype=np.float64)
+    hi = np.array([pts[0].max() + pad, pts[1].max() + pad, pts[2].max() + pad], dtype=np.float64)
     return Box(lo, hi)
 
 
@@ -138,7 +151,11 @@ def make_band(sil: Silhouettes, box: Box, voxel: float, band_in_mm: float) -> Ba
     centres = np.ascontiguousarray(((bc.astype(np.float64) + 0.5) * bsize - 0.5 * voxel).T.astype(np.float32))
     radius = 0.5 * np.sqrt(3.0) * bsize + voxel
     d = np.maximum(sil.distance(centres, cutoff=2 * radius), box.distance(centres))
-    blocks = bc[(d <= radius) & (d >= -band_in_mm - radius)]
+    sel = (d <= radius) & (d >= -band_in_mm - radius)
+    if sil.upper is not None:
+        # Below the split the silhouettes include the base: keep the whole slab.
+        sel |= (d <= radius) & (centres[2] <= sil.z_split + radius)
+    blocks = bc[sel]
     # Local voxel order inside a block: Open3D stores [z][y][x].
     lz, ly, lx = np.meshgrid(np.arange(BLOCK), np.arange(BLOCK), np.arange(BLOCK), indexing="ij")
     local = np.stack([lx.ravel(), ly.ravel(), lz.ravel()], axis=1)
