@@ -85,6 +85,7 @@ def test_study_tables_bias_and_anova(study: Path, capsys: pytest.CaptureFixture[
         "anova",
     ):
         assert (out / f"{name}.csv").is_file() and (out / f"{name}.md").read_text().startswith("| ")
+    assert len(list(out.glob("sd_map_*.png"))) == 4  # per-vertex SD maps (paper Figure 8 / S1)
     for png in ("figure6_accuracy.png", "figure7_volume_perimeter.png"):
         assert (out / png).read_bytes()[:4] == b"\x89PNG"
     scans = _read_csv(out / "scans.csv")

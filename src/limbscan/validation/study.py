@@ -51,12 +51,13 @@ import trimesh
 import yaml
 from scipy import stats
 
+from limbscan import measurement
 from limbscan.errors import InputError
 from limbscan.fileio import read_json, write_bytes, write_json, write_text
 from limbscan.logs import progress
 from limbscan.validation.accuracy import CompareOptions, compare_meshes
 from limbscan.validation.meshes import load_mesh
-from limbscan.validation.render import box_plots
+from limbscan.validation.render import box_plots, render_views
 from limbscan.validation.repeatability import bias_and_mdc, errors_bias_and_mdc, surface_repeatability
 from limbscan.validation.thresholds import ACCURACY_THRESHOLDS, BIAS_LIMIT_PCT, MDC_LIMIT_PCT
 
@@ -315,6 +316,19 @@ def run_study(table: StudyTable, out: Path, options: CompareOptions, repeat_min:
             try:
                 surf, _ = surface_repeatability(aligned, align=False, max_distance_mm=options.max_distance_mm)
                 sj = surf.to_json()
+                sd = surf.per_vertex_sd_mm
+                png = render_views(
+                    aligned[surf.medoid_index],
+                    sd,
+                    measurement.limb_frame(ref, options.axis),
+                    f"{modality} / {model}: per-vertex SD over {len(aligned) - 1} repeats",
+                    "SD (mm)",
+                    cmap="viridis",
+                    vmin=0.0,
+                    vmax=max(float(np.nanpercentile(sd, 99)) if np.isfinite(sd).any() else 1.0, 1e-6),
+                )
+                sd_map = f"sd_map_{_safe(modality)}_{_safe(model)}.png"
+                write_bytes(out / sd_map, png)
                 rep.update(
                     {
                         "medoid": rows[surf.medoid_index]["scan"],
@@ -322,6 +336,7 @@ def run_study(table: StudyTable, out: Path, options: CompareOptions, repeat_min:
                         "mdc_mm": surf.mdc_mm,
                         "per_vertex_sd_median_mm": sj["per_vertex_sd_mm"].get("median"),
                         "per_vertex_p95_median_mm": sj["per_vertex_p95_mm"].get("median"),
+                        "sd_map": sd_map,
                     }
                 )
             except ValueError as exc:
@@ -503,6 +518,9 @@ def _write_outputs(
     write_bytes(out / "figure6_accuracy.png", fig6)
     write_bytes(out / "figure7_volume_perimeter.png", fig7)
     md.append("![accuracy](figure6_accuracy.png)\n\n![volume and perimeter](figure7_volume_perimeter.png)\n")
+    for rep in reps.values():
+        if rep.get("sd_map"):
+            md.append(f"![per-vertex SD {rep['modality']} / {rep['limb_model']}]({rep['sd_map']})\n")
     if warnings:
         md.append("## warnings\n\n" + "".join(f"- {w}\n" for w in warnings))
     write_text(out / "study.md", "\n".join(md))
