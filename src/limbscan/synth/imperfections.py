@@ -55,8 +55,14 @@ class DistortionMap:
         uu, vv = np.meshgrid(np.arange(w, dtype=np.float64), np.arange(h, dtype=np.float64))
         pts = np.stack([uu.ravel(), vv.ravel()], axis=-1).reshape(-1, 1, 2)
         crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 50, 1e-10)
-        xn = cv2.undistortPointsIter(  # type: ignore[attr-defined]
-            pts, camera.K, camera.dist, None, None, crit).reshape(-1, 2)
+        xn = cv2.undistortPoints(pts, camera.K, camera.dist, None, None, None, crit).reshape(-1, 2)
+        # check: distorting the result again must give back the pixel grid
+        back, _ = cv2.projectPoints(np.column_stack([xn, np.ones(len(xn))]), np.zeros(3), np.zeros(3),
+                                    camera.K, camera.dist)
+        err = float(np.abs(back.reshape(-1, 2) - pts.reshape(-1, 2)).max())
+        if err > 1e-3:
+            raise ValueError(f"distortion ({camera.k1}, {camera.k2}) cannot be inverted over the "
+                             f"image (error {err:.3g} px); use smaller coefficients")
         u = camera.fx * xn[:, 0]
         v = camera.fy * xn[:, 1]
         u0, v0 = float(u.min()) - margin_px, float(v.min()) - margin_px

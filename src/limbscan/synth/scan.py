@@ -63,8 +63,9 @@ class SynthConfig:
     """Camera distance to the aim point (TF phantoms get 20 % more)."""
     samples: int = 4
     """MSAA samples."""
-    texels_per_mm: float = 8.0
-    """Limb texture resolution."""
+    texels_per_mm: float = 16.0
+    """Upper bound of the limb texture resolution; the renderer uses about twice the image's
+    pixels per mm at the camera distance, up to this."""
     distortion: tuple[float, float] | None = None
     """Radial distortion (k1, k2); camera.yaml becomes model OPENCV."""
     blur_fraction: float = 0.15
@@ -84,8 +85,8 @@ class SynthConfig:
     """JPEG quality (stills)."""
     mask_every: int = 1
     """Ground-truth masks for every n-th frame."""
-    encoder_threads: int = 2
-    """x264 threads (fixed, so reruns are byte-identical)."""
+    encoder_threads: int = 1
+    """x264 threads (one keeps reruns byte-identical)."""
     pipeline_preset: str = "ci"
     """Pipeline preset written to scan.yaml."""
     skin_tone: int | None = None
@@ -100,9 +101,9 @@ PRESETS: dict[str, SynthConfig] = {
     "ci": SynthConfig(),
     "video": SynthConfig(width=1920, height=1080, duration_s=120.0, mask_every=10,
                          pipeline_preset="video"),
-    "4k": SynthConfig(width=3840, height=2160, duration_s=120.0, mask_every=20, texels_per_mm=12.0,
-                      crf=20, pipeline_preset="video"),
-    "photo": SynthConfig(kind="stills", width=4000, height=3000, shots=60, texels_per_mm=12.0,
+    "4k": SynthConfig(width=3840, height=2160, duration_s=120.0, mask_every=20, crf=20,
+                      pipeline_preset="video"),
+    "photo": SynthConfig(kind="stills", width=4000, height=3000, shots=60,
                          blur_fraction=0.05, focal_equiv_mm=26.0, pipeline_preset="photo"),
 }
 
@@ -134,7 +135,7 @@ class FrameRecord:
     gain: float = 1.0
 
     def to_json(self, K: np.ndarray) -> dict[str, Any]:
-        return {"index": self.index, "time_s": round(self.time_s, 6), "K": K.tolist(),
+        return {"index": self.index, "time_s": self.time_s, "K": K.tolist(),
                 "R": self.pose.R.tolist(), "t": self.pose.t.tolist(), "ring": self.pose.ring,
                 "blurred": self.blur_px > 0, "blur_px": round(self.blur_px, 3),
                 "blur_angle_deg": round(self.blur_angle_deg, 2), "exposure_gain": round(self.gain, 5)}
@@ -243,7 +244,8 @@ def _render_into(tmp: Path, phantom: Phantom, phantom_name: str, cfg: SynthConfi
     layout = mb.layout()
     camera = cm.intrinsics(cfg.width, cfg.height, cfg.focal_equiv_mm, cfg.distortion)
     records, distance = plan_frames(cfg, phantom, seed)
-    scene = build_scene(phantom, layout, seed, cfg.texels_per_mm, cfg.skin_tone)
+    texels = min(cfg.texels_per_mm, max(2.0, 2.0 * camera.fx / (distance - phantom.base_radius_mm)))
+    scene = build_scene(phantom, layout, seed, texels, cfg.skin_tone)
     dmap = imp.DistortionMap(camera) if camera.has_distortion else None
     rw, rh = (dmap.canvas_width, dmap.canvas_height) if dmap else (cfg.width, cfg.height)
     render_K = dmap.canvas_K if dmap else camera.K
@@ -280,7 +282,7 @@ def _render_into(tmp: Path, phantom: Phantom, phantom_name: str, cfg: SynthConfi
             writer = None
     finally:
         if writer is not None:
-            writer.container.close()
+            writer.abort()
         renderer.release()
     render_s = time.perf_counter() - t_render
     # scan folder files
