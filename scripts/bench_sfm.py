@@ -86,7 +86,8 @@ def decode_frames(scan_dir: Path, indices: list[int]) -> dict[int, np.ndarray]:
 
 
 def prepare_from_synth(scan_dir: Path, n_frames: int, work: Path, seed: int) -> Path:
-    """Write 01_frames/02_masks/03_markers of a work folder from a synth scan's ground truth."""
+    """Write 01_frames/02_masks/03_markers of a work folder from a synth scan's ground truth
+    (sharp frames only, as stage A keeps; the ground truth marks motion-blurred ones)."""
     import cv2
 
     from limbscan.inputs import inspect_folder
@@ -97,8 +98,18 @@ def prepare_from_synth(scan_dir: Path, n_frames: int, work: Path, seed: int) -> 
 
     gt = json.loads((scan_dir / "ground_truth" / "cameras.json").read_text())
     entries = gt["frames"]
-    pick = np.unique(np.linspace(0, len(entries) - 1, min(n_frames, len(entries))).round()
-                     .astype(int))
+    mask_dir = scan_dir / "ground_truth" / "masks" / "object"
+    # like stage A: one frame per slot, the nearest sharp one (with a ground-truth mask
+    # where the scan has masks for a sample of frames only)
+    usable = [i for i, e in enumerate(entries) if not e.get("blurred", False)
+              and (mask_dir / frame_name(int(e["index"]))).is_file()]
+    if len(usable) < n_frames:
+        usable = [i for i, e in enumerate(entries) if not e.get("blurred", False)]
+    if len(usable) < n_frames:
+        usable = list(range(len(entries)))
+    slots = np.linspace(0, len(entries) - 1, min(n_frames, len(usable)))
+    arr = np.array(usable)
+    pick = sorted({int(arr[np.argmin(np.abs(arr - s))]) for s in slots})
     chosen = [entries[i] for i in pick]
     images = decode_frames(scan_dir, [int(e["index"]) for e in chosen])
     scan = ScanFolder(scan_dir, work)
@@ -107,7 +118,6 @@ def prepare_from_synth(scan_dir: Path, n_frames: int, work: Path, seed: int) -> 
         d.mkdir(parents=True, exist_ok=True)
     rng = np.random.default_rng(seed)
     frames: dict[str, Any] = {}
-    mask_dir = scan_dir / "ground_truth" / "masks" / "object"
     for e in chosen:
         idx = int(e["index"])
         if idx not in images:
@@ -165,7 +175,7 @@ def run_matcher(prepared: Path, matcher: str, preset: str, extra: dict[str, Any]
     shutil.copytree(prepared, work, symlinks=True)
     inp = Path(json.loads((prepared / "input.json").read_text())["input"])
     scan = ScanFolder(inp, work)
-    row: dict[str, Any] = {"matcher": matcher}
+    row: dict[str, Any] = {"matcher": matcher, "overrides": extra}
     t0 = time.perf_counter()
     try:
         with PeakMemory() as mem, scan.building("sfm"):
@@ -229,8 +239,13 @@ def main() -> int:
     ap.add_argument("--test-scene", action="store_true",
                     help="use the tests' ray-cast scene instead of `limbscan synth` scans")
     ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE",
+                    help="sfm config overrides, e.g. sift_peak_threshold=0.003 (YAML values)")
     ap.add_argument("--out", type=Path, default=ROOT / "bench" / "sfm")
     args = ap.parse_args()
+    import yaml
+
+    extra = {k: yaml.safe_load(v) for k, v in (item.split("=", 1) for item in args.set)}
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
 
     from limbscan.config import load_preset
@@ -263,7 +278,7 @@ def main() -> int:
         log.info("%s: inputs ready in %.0f s", name, time.perf_counter() - t0)
         for matcher in args.matchers:
             row = {"scan": name, "preset": args.preset, **run_matcher(
-                prepared, matcher, preset, {}, truth, args.threads)}
+                prepared, matcher, preset, extra, truth, args.threads)}
             log.info("%s %s: %s", name, matcher, {k: row.get(k) for k in (
                 "status", "seconds", "registered_fraction", "centre_error_median_mm",
                 "centre_error_max_mm", "scale_error_pct", "limb_point_distance_median_mm",

@@ -88,6 +88,7 @@ def _copier(src_root: Path, stage: str) -> Callable[..., dict[str, Any]]:
     return run
 
 
+@pytest.mark.slow
 def test_sfm_end_to_end_metric_accuracy(rendered: Path, tmp_path: Path) -> None:
     """Through the runner: registered, metric, on the surface, PINHOLE with fixed K."""
     shutil.copytree(rendered / "scan", tmp_path / "scan")
@@ -103,7 +104,7 @@ def test_sfm_end_to_end_metric_accuracy(rendered: Path, tmp_path: Path) -> None:
 
     rep = report(scan)
     assert rep["registered_fraction"] >= 0.95
-    assert rep["strategy"] == "incremental"
+    assert rep["strategy"] == "incremental" and rep["misregistered"] == []
     assert rep["mean_reprojection_error_px"] < 1.0
     assert rep["alignment"]["residual_median_mm"] < 1.0
     assert set(rep["timings_s"]) >= {"extract_s", "match_s", "total_s"}
@@ -134,6 +135,7 @@ def test_sfm_end_to_end_metric_accuracy(rendered: Path, tmp_path: Path) -> None:
 # --------------------------------------------------------------------------- retry and errors
 
 
+@pytest.mark.slow
 def test_bad_initial_pair_is_retried_from_the_best_pair(rendered: Path, tmp_path: Path) -> None:
     """Two frames on opposite sides of the limb cannot start a model; the retry can."""
     scan = copy_scan(rendered, tmp_path)
@@ -145,6 +147,7 @@ def test_bad_initial_pair_is_retried_from_the_best_pair(rendered: Path, tmp_path
     assert rep["registered"] >= 19
 
 
+@pytest.mark.slow
 def test_too_few_registered_frames_is_a_one_line_error(rendered: Path, tmp_path: Path) -> None:
     """Frames whose masks are empty have no features and cannot register."""
     scan = copy_scan(rendered, tmp_path)
@@ -159,6 +162,7 @@ def test_too_few_registered_frames_is_a_one_line_error(rendered: Path, tmp_path:
     assert not scan.final_stage_dir("sfm").exists()
 
 
+@pytest.mark.slow
 def test_alignment_residual_above_limit_fails_with_the_residual(rendered: Path,
                                                                 tmp_path: Path) -> None:
     """Marker poses that belong to other frames (two scans mixed up) cannot be aligned."""
@@ -175,6 +179,27 @@ def test_alignment_residual_above_limit_fails_with_the_residual(rendered: Path,
     residual = float(msg.split("median camera-centre residual ")[1].split(" mm")[0])
     assert residual > 3.0
     assert "max_alignment_residual_mm = 3 mm" in msg
+
+
+@pytest.mark.slow
+def test_a_frame_far_from_its_marker_pose_is_dropped_and_cross_checked(rendered: Path,
+                                                                       tmp_path: Path) -> None:
+    """A frame whose marker pose disagrees by 60 mm is a misregistration: dropped from the
+    incremental model, and the marker-pose strategy is tried as a cross-check."""
+    scan = copy_scan(rendered, tmp_path)
+    data = json.loads(scan.marker_cameras.read_text())
+    bad = "frame_000070.png"
+    R = np.asarray(data["frames"][bad]["R"])
+    t = np.asarray(data["frames"][bad]["t"])
+    data["frames"][bad]["t"] = (t - R @ np.array([60.0, 0.0, 0.0])).tolist()  # centre +60 mm x
+    scan.marker_cameras.write_text(json.dumps(data))
+    run_sfm(scan, config())
+    rep = report(scan)
+    assert rep["attempts"][0]["strategy"] == "incremental"
+    assert rep["attempts"][0]["misregistered"] == [bad]
+    assert [a["strategy"] for a in rep["attempts"]] == ["incremental", "marker-poses"]
+    assert rep["registered"] >= 19
+    assert rep["alignment"]["residual_max_mm"] < 10.0
 
 
 def test_missing_mask_and_unknown_init_frame_fail_before_work(rendered: Path,

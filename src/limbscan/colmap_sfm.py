@@ -186,6 +186,7 @@ def extract_features(
     max_image_size: int,
     max_num_features: int,
     threads: int,
+    peak_threshold: float = 0.02 / 3,
 ) -> None:
     """SIFT on ``names`` into a new database, one shared PINHOLE camera."""
     reader = pycolmap.ImageReaderOptions()
@@ -198,6 +199,7 @@ def extract_features(
     extraction.num_threads = threads
     extraction.use_gpu = False
     extraction.sift.max_num_features = max_num_features
+    extraction.sift.peak_threshold = peak_threshold
     pycolmap.extract_features(database, images_dir, image_names=list(names),
                               camera_mode=pycolmap.CameraMode.SINGLE, reader_options=reader,
                               extraction_options=extraction, device=pycolmap.Device.cpu)
@@ -320,13 +322,16 @@ def map_incremental(
     seed: int,
     init_pair: tuple[int, int] | None = None,
 ) -> pycolmap.Reconstruction | None:
-    """COLMAP's incremental mapper; the largest model, or None."""
+    """COLMAP's incremental mapper, then :func:`refine_model`; the largest model, or None."""
     opts = pipeline_options(threads, seed)
     if init_pair is not None:
         opts.init_image_id1, opts.init_image_id2 = int(init_pair[0]), int(init_pair[1])
     out_dir.mkdir(parents=True, exist_ok=True)
     models = pycolmap.incremental_mapping(database, images_dir, out_dir, options=opts)
-    return largest(models)
+    rec = largest(models)
+    if rec is not None:
+        refine_model(rec, threads)
+    return rec
 
 
 def database_images(database: Path) -> dict[str, int]:
@@ -397,16 +402,36 @@ def map_from_poses(
     out_dir.mkdir(parents=True, exist_ok=True)
     rec = pycolmap.triangulate_points(rec, database, images_dir, out_dir, clear_points=True,
                                       options=opts, refine_intrinsics=False)
+    refine_model(rec, threads)
+    drop_weak_images(rec)
+    return rec if rec.num_reg_images() >= 2 else None
+
+
+def refine_model(rec: pycolmap.Reconstruction, threads: int, loss_scale_px: float = 1.0) -> None:
+    """Global bundle adjustment of poses and points with a Cauchy loss (intrinsics fixed).
+
+    COLMAP's mapper ends with a plain least-squares global BA; a robust loss keeps
+    the residual mismatches of a few frames (motion blur, bad tracks) from pulling
+    the poses of the others (on the ci synthetic scans it halves the camera-centre
+    error)."""
     ba = pycolmap.BundleAdjustmentOptions()
     ba.refine_focal_length = False
     ba.refine_principal_point = False
     ba.refine_extra_params = False
     ba.print_summary = False
     ba.ceres.loss_function_type = pycolmap.LossFunctionType.CAUCHY
+    ba.ceres.loss_function_scale = loss_scale_px
     ba.ceres.solver_options.num_threads = threads
     pycolmap.bundle_adjustment(rec, ba)
-    drop_weak_images(rec)
-    return rec if rec.num_reg_images() >= 2 else None
+
+
+def deregister_images(rec: pycolmap.Reconstruction, names: Sequence[str]) -> None:
+    """Deregister the images called ``names`` (their points lose those observations)."""
+    wanted = set(names)
+    for image_id in list(rec.reg_image_ids()):
+        image = rec.image(image_id)
+        if image.name in wanted:
+            rec.deregister_frame(image.frame_id)
 
 
 def drop_weak_images(rec: pycolmap.Reconstruction, min_points: int = MIN_IMAGE_POINTS) -> None:

@@ -118,6 +118,9 @@ class SfmConfig:
     """SIFT extraction image size (longer side, px)."""
     max_num_features: int = 8192
     """SIFT features per image."""
+    sift_peak_threshold: float = 0.0066667
+    """SIFT detection threshold (COLMAP's default 0.02/3; lower finds more features on
+    weakly textured skin)."""
     matcher: Literal["exhaustive", "poses", "sequential"] = "poses"
     """exhaustive (all pairs), poses (pairs from marker-map view overlap) or sequential."""
     pose_neighbours: int = 20
@@ -126,6 +129,9 @@ class SfmConfig:
     """A model registering fewer frames than this fraction is a failure."""
     max_alignment_residual_mm: float = 3.0
     """Median camera-centre residual allowed after Sim3 alignment to the marker frame."""
+    max_camera_residual_mm: float = 10.0
+    """After alignment, a frame this far from its marker-map pose is a misregistration
+    and is dropped."""
     max_pair_angle_deg: float = 60.0
     """poses matcher: only pair cameras whose viewing directions differ by less than this."""
     init_pair: tuple[str, ...] = ()

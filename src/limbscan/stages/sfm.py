@@ -112,7 +112,8 @@ def reconstruct_sparse(scan: ScanFolder, config: PipelineConfig, scan_input: Sca
         with tempfile.TemporaryDirectory(dir=out, prefix=".masks_colmap") as tmp:
             export_masks_colmap(scan.sfm_masks_dir, Path(tmp))
             cs.extract_features(database, scan.sfm_images_dir, names, Path(tmp), pinhole,
-                                cfg.max_image_size, cfg.max_num_features, threads)
+                                cfg.max_image_size, cfg.max_num_features, threads,
+                                cfg.sift_peak_threshold)
         timings["extract_s"] = time.perf_counter() - t
 
         t = time.perf_counter()
@@ -121,8 +122,8 @@ def reconstruct_sparse(scan: ScanFolder, config: PipelineConfig, scan_input: Sca
         timings["match_s"] = time.perf_counter() - t
         ids = cs.database_images(database)
 
-        rec, alignment, attempts = _map_and_align(scan, cfg, threads, database, poses, ids,
-                                                  len(names), timings)
+        (rec, alignment, chosen), attempts = _map_and_align(
+            scan, cfg, threads, database, poses, ids, len(names), timings)
 
     registered = rec.num_reg_images()
     t = time.perf_counter()
@@ -138,7 +139,8 @@ def reconstruct_sparse(scan: ScanFolder, config: PipelineConfig, scan_input: Sca
         "registered_fraction": round(registered / len(names), 4),
         "unregistered": sorted(set(names) - reg_names),
         "frames_with_marker_pose": len(posed),
-        "strategy": attempts[-1]["strategy"],
+        "strategy": chosen["strategy"],
+        "misregistered": chosen["misregistered"],
         "attempts": attempts,
         "matcher": cfg.matcher,
         "pairs": n_pairs,
@@ -177,6 +179,9 @@ def _num_verified_pairs(database: Path) -> int:
         db.close()
 
 
+Tried = tuple[pycolmap.Reconstruction, cs.Alignment, dict[str, Any]]
+
+
 def _map_and_align(
     scan: ScanFolder,
     cfg: SfmConfig,
@@ -186,15 +191,25 @@ def _map_and_align(
     ids: dict[str, int],
     n_frames: int,
     timings: dict[str, float],
-) -> tuple[pycolmap.Reconstruction, cs.Alignment, list[dict[str, Any]]]:
-    """Run the mapping strategies in turn; return the first good aligned model."""
+) -> tuple[Tried, list[dict[str, Any]]]:
+    """Run the mapping strategies in turn; return the chosen aligned model.
+
+    An attempt is good when it registers ``min_registered_fraction`` of the frames and
+    its median camera-centre residual to the marker map is within
+    ``max_alignment_residual_mm``. Frames whose own residual exceeds
+    ``max_camera_residual_mm`` are misregistrations (e.g. a view matched to the
+    wrong, identical-looking marker of the ring): they are deregistered, and the
+    marker-pose strategy, which such ambiguities cannot fool, is tried as well; the
+    good attempt registering most frames wins (the earlier one on a tie)."""
     out = scan.stage_dir(STAGE)
     attempts: list[dict[str, Any]] = []
-    tried: list[tuple[pycolmap.Reconstruction, cs.Alignment, dict[str, Any]]] = []
+    good: list[Tried] = []
+    tried: list[Tried] = []
     forced = _init_pair_ids(cfg, ids)
     names_by_id = {v: k for k, v in ids.items()}
 
-    def attempt(strategy: str, build: Any) -> bool:
+    def attempt(strategy: str, build: Any) -> tuple[bool, bool]:
+        """(good, clean): clean = good with no misregistered frame."""
         t = time.perf_counter()
         with tempfile.TemporaryDirectory(dir=out, prefix=".mapping") as tmp:
             try:
@@ -202,19 +217,35 @@ def _map_and_align(
             except RuntimeError as exc:  # pycolmap raises RuntimeError on internal failures
                 log.warning("sfm: %s failed: %s", strategy, exc)
                 rec = None
-        entry: dict[str, Any] = {"strategy": strategy}
-        ok = False
+        entry: dict[str, Any] = {"strategy": strategy, "registered": 0,
+                                 "registered_fraction": 0.0, "residual_median_mm": None,
+                                 "misregistered": []}
+        ok = clean = False
         if rec is not None:
-            reg = rec.num_reg_images()
+            entry["registered_before_check"] = rec.num_reg_images()
             alignment = cs.align_to_markers(rec, poses, cfg.max_alignment_residual_mm)
+            outliers = sorted(n for n, r in alignment.residuals_mm.items()
+                              if r > cfg.max_camera_residual_mm)
+            if outliers and alignment.median_mm <= cfg.max_alignment_residual_mm:
+                log.warning("sfm: %s: %d frames lie more than %g mm from their marker-map "
+                            "pose and are dropped as misregistered (%s)", strategy,
+                            len(outliers), cfg.max_camera_residual_mm,
+                            ", ".join(outliers[:5]) + (" ..." if len(outliers) > 5 else ""))
+                cs.deregister_images(rec, outliers)
+                alignment = cs.align_to_markers(rec, poses, cfg.max_alignment_residual_mm)
+                entry["misregistered"] = outliers
+            reg = rec.num_reg_images()
             entry.update(registered=reg, registered_fraction=round(reg / n_frames, 4),
                          residual_median_mm=(round(alignment.median_mm, 4)
-                                             if alignment.residuals_mm else None))
+                                             if alignment.residuals_mm else None),
+                         residual_max_mm=(round(alignment.max_mm, 4)
+                                          if alignment.residuals_mm else None))
             ok = (reg / n_frames >= cfg.min_registered_fraction
                   and alignment.median_mm <= cfg.max_alignment_residual_mm)
+            clean = ok and not entry["misregistered"]
             tried.append((rec, alignment, entry))
-        else:
-            entry.update(registered=0, registered_fraction=0.0, residual_median_mm=None)
+            if ok:
+                good.append((rec, alignment, entry))
         entry["seconds"] = round(time.perf_counter() - t, 3)
         entry["ok"] = ok
         attempts.append(entry)
@@ -222,41 +253,44 @@ def _map_and_align(
         log.info("sfm: %s registered %d/%d frames%s", strategy, entry["registered"], n_frames,
                  "" if entry["residual_median_mm"] is None
                  else f", alignment residual median {entry['residual_median_mm']:.3f} mm")
-        return ok
+        return ok, clean
+
+    def best() -> tuple[Tried, list[dict[str, Any]]]:
+        chosen = max(good, key=lambda g: g[0].num_reg_images())  # first of the ties
+        chosen[2]["chosen"] = True
+        return chosen, attempts
 
     first = "incremental" if forced is None else "incremental-forced-pair"
     if forced is not None:
         log.info("sfm: first attempt starts from %s", " + ".join(cfg.init_pair))
-    if attempt(first, lambda d: cs.map_incremental(database, scan.sfm_images_dir, d, threads,
-                                                    cfg.seed, forced)):
-        return _pick(tried[-1], attempts)
-    pair = cs.best_initial_pair(database, poses, exclude=[forced] if forced else [])
-    if pair is not None:
-        log.info("sfm: retrying from the best initial pair %s + %s",
-                 names_by_id.get(pair[0]), names_by_id.get(pair[1]))
-        if attempt("incremental-best-pair",
-                   lambda d: cs.map_incremental(database, scan.sfm_images_dir, d, threads,
-                                                cfg.seed, pair)):
-            return _pick(tried[-1], attempts)
-    log.info("sfm: retrying from the marker-map poses")
-    if attempt("marker-poses", lambda d: cs.map_from_poses(database, scan.sfm_images_dir, d,
-                                                           poses, threads, cfg.seed)):
-        return _pick(tried[-1], attempts)
+    ok, clean = attempt(first, lambda d: cs.map_incremental(
+        database, scan.sfm_images_dir, d, threads, cfg.seed, forced))
+    if clean:
+        return best()
+    if not ok:
+        pair = cs.best_initial_pair(database, poses, exclude=[forced] if forced else [])
+        if pair is not None:
+            log.info("sfm: retrying from the best initial pair %s + %s",
+                     names_by_id.get(pair[0]), names_by_id.get(pair[1]))
+            ok, clean = attempt("incremental-best-pair", lambda d: cs.map_incremental(
+                database, scan.sfm_images_dir, d, threads, cfg.seed, pair))
+            if clean:
+                return best()
+    log.info("sfm: %s from the marker-map poses",
+             "cross-checking" if good else "retrying")
+    attempt("marker-poses", lambda d: cs.map_from_poses(database, scan.sfm_images_dir, d,
+                                                        poses, threads, cfg.seed))
+    if good:
+        return best()
     raise _failure(cfg, tried, attempts, n_frames)
 
 
-def _pick(chosen: tuple[pycolmap.Reconstruction, cs.Alignment, dict[str, Any]],
-          attempts: list[dict[str, Any]]) -> tuple[pycolmap.Reconstruction, cs.Alignment,
-                                                   list[dict[str, Any]]]:
-    rec, alignment, _ = chosen
-    return rec, alignment, attempts
-
-
-def _failure(cfg: SfmConfig, tried: list[tuple[pycolmap.Reconstruction, cs.Alignment,
-                                                dict[str, Any]]],
-             attempts: list[dict[str, Any]], n_frames: int) -> StageError:
+def _failure(cfg: SfmConfig, tried: list[Tried], attempts: list[dict[str, Any]],
+             n_frames: int) -> StageError:
     strategies = ", ".join(a["strategy"] for a in attempts)
-    enough = [t for t in tried if t[2]["registered_fraction"] >= cfg.min_registered_fraction]
+    enough = [t for t in tried
+              if t[2]["registered_before_check"] / n_frames >= cfg.min_registered_fraction
+              and not t[2]["misregistered"]]
     if enough:
         _, alignment, entry = min(enough, key=lambda t: t[1].median_mm)
         if not alignment.residuals_mm:
