@@ -57,7 +57,7 @@ def distort(img: np.ndarray, Kd: np.ndarray, dist: np.ndarray) -> np.ndarray:
     h, w = img.shape
     u, v = np.meshgrid(np.arange(w, dtype=np.float64), np.arange(h, dtype=np.float64))
     pts = np.stack([u.ravel(), v.ravel()], axis=1).reshape(-1, 1, 2)
-    und = cv2.undistortPoints(pts, Kd, dist, P=Kd).reshape(h, w, 2).astype(np.float32)
+    und = aruco.undistort_points(pts, Kd, dist).reshape(h, w, 2).astype(np.float32)
     return cv2.remap(img, und[..., 0], und[..., 1], cv2.INTER_LINEAR, borderValue=90)
 
 

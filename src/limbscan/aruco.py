@@ -71,6 +71,8 @@ class DetectionResult:
 
     tags: FrameObservations = field(default_factory=dict)
     rejected: list[dict[str, Any]] = field(default_factory=list)
+    sigma: dict[int, float] = field(default_factory=dict)
+    """Standard error (px) of each tag's corners, from its edge fits."""
 
 
 class MarkerDetector:
@@ -78,11 +80,12 @@ class MarkerDetector:
 
     A detection is rejected when its id is not among ``expected_ids`` (when given),
     when the same id appears twice in one image, or when its quad is degenerate (not
-    convex, a side shorter than ``min_side_px``, or a side ratio under ``min_side_ratio``).
+    convex, a side shorter than ``min_side_px``, a side ratio under ``min_side_ratio``, cells
+    thinner than ``min_cell_px``) or its edges are not straight (occluded, damaged).
     """
 
     def __init__(self, dictionary: str, expected_ids: Iterable[int] | None = None,
-                 min_side_px: float = 8.0, min_side_ratio: float = 0.2) -> None:
+                 min_side_px: float = 8.0, min_side_ratio: float = 0.2, min_cell_px: float = 2.0) -> None:
         self.dictionary_name = dictionary
         self.dictionary = get_dictionary(dictionary)
         n = dictionary_size(self.dictionary)
@@ -94,6 +97,7 @@ class MarkerDetector:
         self.expected_ids = ids
         self.min_side_px = min_side_px
         self.min_side_ratio = min_side_ratio
+        self.min_cell_px = min_cell_px
         params = cv2.aruco.DetectorParameters()
         params.cornerRefinementMethod = cv2.aruco.CORNER_REFINE_SUBPIX
         params.cornerRefinementWinSize = 4
@@ -118,18 +122,33 @@ class MarkerDetector:
             if len(quads) > 1:
                 out.rejected.append({"id": tag_id, "reason": f"seen {len(quads)} times in one image"})
                 continue
-            reason = quad_problem(quads[0], self.min_side_px, self.min_side_ratio)
+            reason = quad_problem(quads[0], self.min_side_px, self.min_side_ratio, self.min_cell_px,
+                                  self.dictionary.markerSize + 2)
             if reason:
                 out.rejected.append({"id": tag_id, "reason": reason})
                 continue
-            q = refine_corners(gray, quads[0], self.dictionary.markerSize + 2)
-            if K is not None and dist is not None and np.any(dist != 0):
-                q = cv2.undistortPoints(q.reshape(-1, 1, 2), K, dist, P=K).reshape(4, 2)
+            undistort = (K, dist) if K is not None and dist is not None and np.any(dist != 0) else None
+            refined = refine_corners(gray, quads[0], self.dictionary.markerSize + 2, undistort=undistort)
+            if refined is None:
+                out.rejected.append({"id": tag_id, "reason": "edges not straight (occluded or damaged)"})
+                continue
+            q, sigma = refined
+            out.sigma[tag_id] = sigma
             out.tags[tag_id] = q
         return out
 
 
-def refine_corners(gray: np.ndarray, quad: np.ndarray, cells: int, iterations: int = 3) -> np.ndarray:
+def undistort_points(pts: np.ndarray, K: np.ndarray, dist: np.ndarray) -> np.ndarray:
+    """Pixel coordinates with the lens distortion removed (same K), iterated to 1e-9 px."""
+    criteria = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 50, 1e-12)
+    out = cv2.undistortPoints(np.asarray(pts, np.float64).reshape(-1, 1, 2), K, dist, R=None, P=K,
+                              criteria=criteria)
+    return np.asarray(out).reshape(-1, 2)
+
+
+def refine_corners(gray: np.ndarray, quad: np.ndarray, cells: int, iterations: int = 3,
+                   max_line_rms_px: float = 0.35,
+                   undistort: tuple[np.ndarray, np.ndarray] | None = None) -> tuple[np.ndarray, float] | None:
     """Corners as intersections of straight lines fitted to the four outer edges.
 
     OpenCV's corner refinements pull the corners of a blurred black square inward by
@@ -138,22 +157,32 @@ def refine_corners(gray: np.ndarray, quad: np.ndarray, cells: int, iterations: i
     normal the edge sits at the centroid of the (dark-to-light) intensity gradient;
     a total-least-squares line through those edge points per side and the
     intersections of neighbouring lines give the corners. ``cells`` is the number of
-    modules across the marker (bits + 2 border cells). Falls back to ``quad`` when
-    the edges cannot be measured.
+    modules across the marker (bits + 2 border cells). Returns the corners and their
+    standard error (px) propagated from the scatter of the edge points about their
+    lines (large for small, oblique, blurred markers), or None when an edge is
+    not straight (RMS distance of its edge points to their line above
+    ``max_line_rms_px`` or 1.5 % of the side: an occluded or damaged marker) or cannot
+    be measured. With ``undistort = (K, dist)`` the edge points are undistorted before
+    the lines are fitted (edges are straight only in the undistorted image) and the
+    corners are returned in undistorted pixel coordinates.
     """
     img = gray.astype(np.float32)
     quad = np.asarray(quad, np.float64)
     side = float(np.mean(np.linalg.norm(quad - np.roll(quad, -1, axis=0), axis=1)))
-    half = float(np.clip(0.45 * side / cells, 1.0, 4.0))
-    offs = np.arange(-half, half + 1e-9, 0.25)
+    max_line_rms_px = max(max_line_rms_px, 0.015 * side)
     centre = quad.mean(axis=0)
     lines = []
+    fits: list[tuple[np.ndarray, np.ndarray, float, int, float]] = []
     for k in range(4):
         a, b = quad[k], quad[(k + 1) % 4]
         d = (b - a) / np.linalg.norm(b - a)
         n = np.array([d[1], -d[0]])
         if n @ (0.5 * (a + b) - centre) < 0:
             n = -n
+        # the border cell's width across this side (foreshortened views squeeze it)
+        extent = float(np.max((a - quad) @ n))
+        half = float(np.clip(0.45 * extent / cells, 0.5, 4.0))
+        offs = np.arange(-half, half + 1e-9, 0.125 if half < 1.0 else 0.25)
         ts = np.linspace(0.2, 0.8, max(6, int(np.linalg.norm(b - a) / 1.5)))
         pts = a + ts[:, None] * (b - a)
         shift = np.zeros(len(pts))
@@ -168,36 +197,65 @@ def refine_corners(gray: np.ndarray, quad: np.ndarray, cells: int, iterations: i
             ok = weight > 1e-3
             step = np.where(ok, (grad * mid).sum(axis=1) / np.maximum(weight, 1e-9), 0.0)
             shift += np.clip(step, -1.0, 1.0)
-        good = np.abs(shift) < 2.0
-        if good.sum() < 4:
-            return quad
+        good = np.abs(shift) < 3.0
+        if good.sum() < max(4, 0.6 * len(pts)):
+            return None
         edge = pts[good] + shift[good, None] * n
+        if undistort is not None:
+            edge = undistort_points(edge, *undistort)
         mean = edge.mean(axis=0)
-        _, _, vt = np.linalg.svd(edge - mean)
+        _, sv, vt = np.linalg.svd(edge - mean)
+        if sv[1] / np.sqrt(len(edge)) > max_line_rms_px:
+            return None
         normal = vt[1]
         lines.append(np.array([normal[0], normal[1], -normal @ mean]))
+        along = (edge - mean) @ vt[0]
+        fits.append((mean, vt[0], max(float(sv[1]) / np.sqrt(max(len(edge) - 2, 1)), 0.02),
+                     len(edge), float(along @ along)))
     out = np.empty((4, 2))
+    var = np.empty(4)
     for k in range(4):
         p = np.cross(lines[k - 1], lines[k])  # corner k joins side k-1 and side k
         if abs(p[2]) < 1e-12:
-            return quad
+            return None
         out[k] = p[:2] / p[2]
-    if np.max(np.linalg.norm(out - quad, axis=1)) > max(2.0, 0.1 * side):
-        return quad
-    return out
+        v = 0.0
+        for mean, direction, r, n_pts, spread in (fits[k - 1], fits[k]):
+            d = float((out[k] - mean) @ direction)
+            v += r * r * (1.0 / n_pts + d * d / max(spread, 1e-9))
+        (ax, ay), (bx, by) = fits[k - 1][1], fits[k][1]
+        sin = abs(float(ax * by - ay * bx))
+        var[k] = v / max(sin * sin, 1e-3)
+    ref = quad if undistort is None else undistort_points(quad, *undistort)
+    if np.max(np.linalg.norm(out - ref, axis=1)) > max(3.0, 0.2 * side):
+        return None
+    return out, float(np.sqrt(var.mean()))
 
 
-def quad_problem(quad: np.ndarray, min_side_px: float, min_side_ratio: float) -> str:
-    """Why a detected quad is not a trustworthy marker ('' when it is)."""
-    sides = np.linalg.norm(quad - np.roll(quad, -1, axis=0), axis=1)
+def quad_problem(quad: np.ndarray, min_side_px: float, min_side_ratio: float,
+                 min_cell_px: float = 0.0, cells: int = 6) -> str:
+    """Why a detected quad is not a trustworthy marker ('' when it is).
+
+    A marker of ``cells`` modules across whose cells are thinner than ``min_cell_px``
+    in some direction (small, or seen too obliquely) cannot have its edges measured.
+    """
     if not np.all(np.isfinite(quad)):
         return "non-finite corners"
+    sides = np.linalg.norm(quad - np.roll(quad, -1, axis=0), axis=1)
     if sides.min() < min_side_px:
         return f"too small ({sides.min():.1f} px side)"
     if sides.min() < min_side_ratio * sides.max():
         return f"too oblique (side ratio {sides.min() / sides.max():.2f})"
     if not cv2.isContourConvex(quad.astype(np.float32).reshape(-1, 1, 2)):
         return "not convex"
+    if min_cell_px > 0:
+        widths = []
+        for k in range(4):
+            a, b = quad[k], quad[(k + 1) % 4]
+            d = (b - a) / np.linalg.norm(b - a)
+            widths.append(float(np.max(np.abs((quad - a) @ np.array([d[1], -d[0]])))))
+        if min(widths) / cells < min_cell_px:
+            return f"cells too thin ({min(widths) / cells:.1f} px)"
     return ""
 
 
@@ -416,6 +474,7 @@ class Residuals:
 
 def optimise_map(m: MarkerMap, observations: Mapping[str, FrameObservations], K: np.ndarray,
                  loss: str = "huber", loss_scale_px: float = 1.0, max_nfev: int = 200,
+                 sigmas: Mapping[str, Mapping[int, float]] | None = None,
                  ) -> tuple[MarkerMap, Residuals]:
     """Jointly refine every tag pose and every camera pose of ``m``.
 
@@ -423,6 +482,9 @@ def optimise_map(m: MarkerMap, observations: Mapping[str, FrameObservations], K:
     mapped images with ``scipy.optimize.least_squares`` (trust-region reflective, a
     sparse Jacobian pattern, a robust ``loss`` of scale ``loss_scale_px``). The first
     tag of the map stays fixed (it fixes the gauge; the scale comes from the tag side).
+    With ``sigmas`` (standard errors of the corners per image and tag, px) every
+    observation is weighted by the inverse of its error relative to the median error,
+    so precise (large, sharp, frontal) markers count more; residuals are reported in px.
     """
     cams = sorted(m.cameras)
     ref = next(iter(m.tags))
@@ -435,6 +497,13 @@ def optimise_map(m: MarkerMap, observations: Mapping[str, FrameObservations], K:
     o_cam = np.array([cam_index[n] for n, _, _ in obs])
     o_tag = np.array([tag_index.get(i, -1) for _, i, _ in obs])
     o_uv = np.stack([c for _, _, c in obs])  # (n_obs, 4, 2)
+    if sigmas:
+        s_o = np.array([sigmas.get(n, {}).get(i, np.nan) for n, i, _ in obs])
+        s_o = np.where(np.isfinite(s_o), s_o, np.nanmedian(s_o) if np.isfinite(s_o).any() else 1.0)
+        s_o = np.maximum(s_o, 0.03)
+        o_w = (np.median(s_o) / s_o)[:, None, None]
+    else:
+        o_w = np.ones((len(obs), 1, 1))
     sq = square_points(m.size_mm)
     nc, nt = len(cams), len(free_tags)
 
@@ -460,14 +529,15 @@ def optimise_map(m: MarkerMap, observations: Mapping[str, FrameObservations], K:
         tt = np.concatenate([t[:, 3:], T_ref[None, :3, 3]])
         return Rc, c[:, 3:], Rt, tt
 
-    def residuals(x: np.ndarray) -> np.ndarray:
+    def residuals(x: np.ndarray, weighted: bool = True) -> np.ndarray:
         Rc, tc, Rt, tt = unpack(x)
         Xw = np.einsum("oij,kj->oki", Rt[o_tag], sq) + tt[o_tag][:, None, :]
         Xc = np.einsum("oij,okj->oki", Rc[o_cam], Xw) + tc[o_cam][:, None, :]
         z = np.maximum(Xc[..., 2], 1e-6)
         u = K[0, 0] * Xc[..., 0] / z + K[0, 2]
         v = K[1, 1] * Xc[..., 1] / z + K[1, 2]
-        return (np.stack([u, v], axis=-1) - o_uv).ravel()
+        r = np.stack([u, v], axis=-1) - o_uv
+        return (r * o_w if weighted else r).ravel()
 
     sparsity = lil_matrix((8 * len(obs), 6 * (nc + nt)), dtype=np.int8)
     for k in range(len(obs)):
@@ -476,8 +546,11 @@ def optimise_map(m: MarkerMap, observations: Mapping[str, FrameObservations], K:
         if o_tag[k] >= 0:
             j = 6 * (nc + o_tag[k])
             sparsity[rows, j:j + 6] = 1
+    # tight LSMR tolerances: with the defaults the inexact trust-region steps need
+    # hundreds of iterations on maps of ~30 tags and ~40 images
     result = least_squares(residuals, pack(), jac="2-point", jac_sparsity=sparsity.tocsr(),
                            loss=loss, f_scale=loss_scale_px, x_scale="jac", method="trf",
+                           tr_solver="lsmr", tr_options={"atol": 1e-12, "btol": 1e-12},
                            max_nfev=max_nfev, xtol=1e-10, ftol=1e-10)
     log.debug("marker map optimisation: %s, cost %.4g -> %.4g, %d evaluations",
               result.message, 0.5 * np.sum(residuals(pack()) ** 2), result.cost, result.nfev)
@@ -485,7 +558,7 @@ def optimise_map(m: MarkerMap, observations: Mapping[str, FrameObservations], K:
     new = MarkerMap(m.size_mm,
                     {ref: T_ref.copy(), **{i: pose_matrix(Rt[k], tt[k]) for i, k in tag_index.items()}},
                     {n: pose_matrix(Rc[k], tc[k]) for n, k in cam_index.items()})
-    r = residuals(result.x).reshape(len(obs), 4, 2)
+    r = residuals(result.x, weighted=False).reshape(len(obs), 4, 2)
     return new, Residuals({(n, i): r[k] for k, (n, i, _) in enumerate(obs)})
 
 
@@ -568,7 +641,8 @@ class MapSolution:
 
 def solve_map(observations: Mapping[str, FrameObservations], K: np.ndarray, size_mm: float,
               loss: str = "huber", loss_scale_px: float = 1.0, max_observation_rms_px: float = 2.0,
-              max_frame_rms_px: float = 3.0, min_tag_frames: int = 2) -> MapSolution:
+              max_frame_rms_px: float = 3.0, min_tag_frames: int = 2,
+              sigmas: Mapping[str, Mapping[int, float]] | None = None) -> MapSolution:
     """Build, optimise and clean a marker map, expressed in the marker frame.
 
     Tags seen in fewer than ``min_tag_frames`` images are left out; after a first joint
@@ -588,7 +662,7 @@ def solve_map(observations: Mapping[str, FrameObservations], K: np.ndarray, size
     for n in obs:
         if n not in m.cameras:
             rejected[n] = "could not be registered to the map"
-    m, res = optimise_map(m, obs, K, loss, loss_scale_px)
+    m, res = optimise_map(m, obs, K, loss, loss_scale_px, sigmas=sigmas)
     dropped: list[tuple[str, int, float]] = []
     bad = [(n, i, rms(r)) for (n, i), r in res.per_observation.items() if rms(r) > max_observation_rms_px]
     if bad:
@@ -598,7 +672,7 @@ def solve_map(observations: Mapping[str, FrameObservations], K: np.ndarray, size
         for n in [n for n in m.cameras if not any(i in m.tags for i in obs[n])]:
             rejected[n] = "all its markers were outliers"
             del m.cameras[n]
-        m, res = optimise_map(m, obs, K, loss, loss_scale_px)
+        m, res = optimise_map(m, obs, K, loss, loss_scale_px, sigmas=sigmas)
     for _ in range(3):
         worst = {n: res.frame_rms(n) for n in m.cameras}
         too_high = [n for n, e in worst.items() if e > max_frame_rms_px]
@@ -609,7 +683,7 @@ def solve_map(observations: Mapping[str, FrameObservations], K: np.ndarray, size
             del m.cameras[n]
         if not m.cameras:
             break
-        m, res = optimise_map(m, obs, K, loss, loss_scale_px)
+        m, res = optimise_map(m, obs, K, loss, loss_scale_px, sigmas=sigmas)
     if m.tags and m.cameras:
         m = m.transformed(marker_frame(m))
     return MapSolution(m, res, rejected, dropped, dropped_tags)

@@ -72,6 +72,7 @@ def map_markers(scan: ScanFolder, config: PipelineConfig, scan_input: ScanInput)
     detector = aruco.MarkerDetector(spec.dictionary, cfg.marker_ids or None, cfg.min_marker_px)
 
     observations: dict[str, aruco.FrameObservations] = {}
+    sigmas: dict[str, dict[int, float]] = {}
     detection_rejects: dict[str, list[dict[str, Any]]] = {}
     for path in progress(frames, "detecting markers"):
         img = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
@@ -85,6 +86,7 @@ def map_markers(scan: ScanFolder, config: PipelineConfig, scan_input: ScanInput)
                              "(then rerun --from frames)")
         result = detector.detect(img, K, dist if camera.has_distortion else None)
         observations[path.name] = result.tags
+        sigmas[path.name] = result.sigma
         if result.rejected:
             detection_rejects[path.name] = result.rejected
 
@@ -108,7 +110,8 @@ def map_markers(scan: ScanFolder, config: PipelineConfig, scan_input: ScanInput)
                          "add views that show neighbouring tags of different groups together")
 
     sol = aruco.solve_map(usable, K, spec.size_mm, cfg.loss, cfg.loss_scale_px,
-                          cfg.max_observation_rms_px, cfg.max_frame_rms_px, cfg.min_tag_frames)
+                          cfg.max_observation_rms_px, cfg.max_frame_rms_px, cfg.min_tag_frames,
+                          sigmas if cfg.weight_by_precision else None)
     m = sol.map
     if len(m.cameras) < cfg.min_frames:
         raise StageError(STAGE, f"only {len(m.cameras)} of {len(frames)} frames fit the marker map "

@@ -1,0 +1,168 @@
+"""Accuracy and speed of stage C (`markers`) on `limbscan synth` scans.
+
+For every phantom: render the scan with ``limbscan synth`` unless it is cached in
+``/tmp/limbscan-cache/<phantom>-<preset>-<seed>/``, decode the video frames at the
+ground-truth indices (every ``--every``-th one) with PyAV, run the real `markers`
+stage on them and compare with ``ground_truth/markers.json`` and ``cameras.json``:
+
+* marker corner RMS (mm) after a rigid (no scale) alignment, and directly in the
+  marker frame (checks the frame definition too);
+* scale error: mean tag side vs the truth;
+* camera centre error (median, mm) and rotation error (median, degrees), in the
+  marker frame;
+* reprojection RMS (px), planarity, run time.
+
+Writes ``bench_markers.json`` and ``bench_markers.md`` to ``--out``.
+
+    python scripts/bench_markers.py --phantoms tt-conical tt-cylindrical tf-aqua tf-ischial
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shutil
+import sys
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+import av
+import cv2
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from limbscan.cli import main as cli_main
+from limbscan.config import PipelineConfig
+from limbscan.fileio import read_json, write_json, write_text
+from limbscan.inputs import ScanInput, inspect_folder
+from limbscan.runner import Stage, run_pipeline
+from limbscan.scanfolder import ScanFolder
+
+
+def decoded_frames(video: Path, indices: set[int]) -> dict[int, np.ndarray]:
+    out = {}
+    with av.open(str(video)) as c:
+        for k, frame in enumerate(c.decode(c.streams.video[0])):
+            if k in indices:
+                out[k] = frame.to_ndarray(format="bgr24")
+            if k > max(indices):
+                break
+    return out
+
+
+def kabsch(src: np.ndarray, dst: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    cs, cd = src.mean(0), dst.mean(0)
+    U, _, Vt = np.linalg.svd((src - cs).T @ (dst - cd))
+    D = np.diag([1, 1, np.sign(np.linalg.det(Vt.T @ U.T))])
+    R = Vt.T @ D @ U.T
+    return R, cd - R @ cs
+
+
+def bench_one(folder: Path, every: int) -> dict[str, Any]:
+    truth_m = read_json(folder / "ground_truth" / "markers.json")
+    truth_c = read_json(folder / "ground_truth" / "cameras.json")
+    gt_frames = {f["index"]: f for f in truth_c["frames"]}
+    wanted = {i for i in gt_frames if i % every == 0}
+    images = decoded_frames(next(folder.glob("video.*")), wanted)
+    scan_input: ScanInput = inspect_folder(folder)
+
+    def frames_stage(scan: ScanFolder, config: PipelineConfig, si: ScanInput) -> dict[str, Any]:
+        scan.frames_dir.mkdir(parents=True)
+        for i, img in images.items():
+            cv2.imwrite(str(scan.frame_path(i)), img)
+        write_json(scan.frames_camera, si.camera.to_yaml_dict())
+        return {"frames": len(images)}
+
+    work = Path(tempfile.mkdtemp(prefix="bench_markers_"))
+    try:
+        scan = ScanFolder(folder, work / "work")
+        stages = (Stage("frames", frames_stage, ("frames",)),
+                  Stage("markers", "limbscan.stages.markers:map_markers", ("markers",)))
+        t0 = time.perf_counter()
+        outcomes = run_pipeline(scan, PipelineConfig(), scan_input, stages=stages)
+        seconds = next(o.seconds for o in outcomes if o.name == "markers")
+        elapsed = time.perf_counter() - t0
+        mp = read_json(scan.marker_map)
+        cams = read_json(scan.marker_cameras)["frames"]
+        report = read_json(scan.markers_report)
+    finally:
+        shutil.rmtree(work, ignore_errors=True)
+    ids = sorted(set(mp["markers"]) & set(truth_m["markers"]), key=int)
+    est = np.concatenate([np.array(mp["markers"][i]["corners_mm"]) for i in ids])
+    ref = np.concatenate([np.array(truth_m["markers"][i]) for i in ids])
+    R, t = kabsch(est, ref)
+    rigid_rms = float(np.sqrt(np.mean(np.sum((est @ R.T + t - ref) ** 2, axis=1))))
+    direct_rms = float(np.sqrt(np.mean(np.sum((est - ref) ** 2, axis=1))))
+    # scale: the best similarity fit (Umeyama) between the mapped and the true corners
+    ec, rc = est - est.mean(0), ref - ref.mean(0)
+    scale_err = float(np.sum((ec @ R.T) * rc) / np.sum(ec * ec) - 1)
+    # and the map's extent: mean distance between tag centres vs the truth
+    ce, cr = est.reshape(-1, 4, 3).mean(1), ref.reshape(-1, 4, 3).mean(1)
+    iu = np.triu_indices(len(ce), 1)
+    dist_e = np.linalg.norm(ce[:, None] - ce[None], axis=2)[iu]
+    dist_r = np.linalg.norm(cr[:, None] - cr[None], axis=2)[iu]
+    extent_err = float(dist_e.mean() / dist_r.mean() - 1)
+    centre, rot = [], []
+    for name, c in cams.items():
+        g = gt_frames[int(name[6:12])]
+        Rg, tg = np.array(g["R"]), np.array(g["t"])
+        Re, te = np.array(c["R"]), np.array(c["t"])
+        centre.append(float(np.linalg.norm(-Re.T @ te + Rg.T @ tg)))
+        rot.append(float(np.rad2deg(Rotation.from_matrix(Re @ Rg.T).magnitude())))
+    return {
+        "frames": len(images), "frames_used": len(cams), "tags_mapped": len(ids),
+        "tags_truth": len(truth_m["markers"]),
+        "corner_rms_rigid_mm": rigid_rms, "corner_rms_direct_mm": direct_rms,
+        "scale_error_percent": 100 * scale_err,
+        "centre_distance_error_percent": 100 * extent_err,
+        "frames_rejected": report["frames_rejected"],
+        "camera_centre_median_mm": float(np.median(centre)), "camera_centre_max_mm": float(np.max(centre)),
+        "rotation_median_deg": float(np.median(rot)), "rotation_max_deg": float(np.max(rot)),
+        "reprojection_rms_px": report["overall_rms_px"], "frame_rms_max_px": report["frame_rms_px"]["max"],
+        "planarity_rms_mm": report["planarity_rms_mm"],
+        "free_side_spread_percent": report["scale_consistency"]["relative_spread_percent"],
+        "stage_seconds": seconds, "total_seconds": elapsed,
+    }
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--phantoms", nargs="+",
+                    default=["tt-conical", "tt-cylindrical", "tf-aqua", "tf-ischial"])
+    ap.add_argument("--preset", default="ci")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--every", type=int, default=5, help="use every N-th ground-truth frame")
+    ap.add_argument("--cache", type=Path, default=Path("/tmp/limbscan-cache"))
+    ap.add_argument("--out", type=Path, default=Path("/tmp/limbscan-bench/markers"))
+    args = ap.parse_args()
+    results: dict[str, Any] = {}
+    for ph in args.phantoms:
+        folder = args.cache / f"{ph}-{args.preset}-{args.seed}"
+        if not (folder / "ground_truth" / "markers.json").is_file():
+            code = cli_main(["synth", "--phantom", ph, "--preset", args.preset, "--seed", str(args.seed),
+                             "--out", str(folder)])
+            if code != 0:
+                print(f"synth {ph} failed ({code})", file=sys.stderr)
+                continue
+        results[ph] = bench_one(folder, args.every)
+        print(ph, json.dumps(results[ph], indent=1))
+    targets = {"corner_rms_rigid_mm": 0.05, "camera_centre_median_mm": 0.5, "scale_error_percent": 0.05,
+               "rotation_median_deg": 0.1}
+    write_json(args.out / "bench_markers.json", {"preset": args.preset, "seed": args.seed,
+                                                 "every": args.every, "targets": targets, "results": results})
+    keys = ["frames_used", "tags_mapped", "corner_rms_rigid_mm", "corner_rms_direct_mm",
+            "scale_error_percent", "centre_distance_error_percent", "camera_centre_median_mm",
+            "rotation_median_deg", "frame_rms_max_px", "stage_seconds"]
+    lines = ["| phantom | " + " | ".join(keys) + " |", "|" + "---|" * (len(keys) + 1)]
+    for ph, r in results.items():
+        lines.append(f"| {ph} | " + " | ".join(f"{r[k]:.4g}" if isinstance(r[k], float) else str(r[k])
+                                             for k in keys) + " |")
+    write_text(args.out / "bench_markers.md", "\n".join(lines) + "\n")
+    print("\n".join(lines))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
