@@ -13,9 +13,16 @@ For every parametric phantom of ``limbscan.synth`` (the very mesh written as
   own slices (the ROI re-derived on the smoothed mesh, as the pipeline does) and at the
   same heights, and run time.
 
+With ``--dense-mesh MESH --scan SCAN``, also runs stage smooth's mesh work on a real
+dense mesh of a synthetic scan (e.g. ``05_dense/mesh.ply``) and compares its ROI
+(``--roi-length`` from the distal end) with the same ROI of the scan's
+``ground_truth/limb.ply``.
+
 Writes ``bench_measure.json`` and ``bench_measure.md`` to ``--out``.
 
-    python scripts/bench_measure.py --refine none 0.5 --out bench
+    python scripts/bench_measure.py --refine none 0.75 --out bench
+    python scripts/bench_measure.py --phantoms --dense-mesh WORK/05_dense/mesh.ply \
+        --scan /tmp/limbscan-cache/tt-conical-ci-0 --roi-length 150 --out /tmp/bm
 """
 
 from __future__ import annotations
@@ -113,6 +120,43 @@ def bench_phantom(name: str, refines: list[float | None]) -> dict[str, Any]:
     return out
 
 
+def bench_dense(mesh_path: Path, scan: Path, roi_length: float | None,
+                refines: list[float | None]) -> dict[str, Any]:
+    from limbscan.inputs import load_scan_info
+    from limbscan.measurement import load_mesh
+
+    raw = load_mesh(mesh_path)
+    gt_mesh = load_mesh(scan / "ground_truth" / "limb.ply")
+    scan_yaml = scan / "scan.yaml"
+    roi = RoiSpec(length_mm=roi_length) if roi_length else \
+        load_scan_info(scan_yaml if scan_yaml.is_file() else None).roi
+    gt = measure_mesh(gt_mesh, roi, 10)
+    out: dict[str, Any] = {"dense_mesh": str(mesh_path), "scan": str(scan),
+                           "faces": len(raw.faces), "roi": dataclasses.asdict(roi), "runs": []}
+    for refine in refines:
+        t = time.perf_counter()
+        res = smooth_limb(raw, SmoothConfig(refine_edge_mm=refine))
+        seconds = time.perf_counter() - t
+        m = measure_mesh(res.mesh, roi, 10)
+        same = slice_perimeters(res.mesh, [s.height_mm for s in gt.slices])
+        run = {"refine_edge_mm": refine, "faces": len(res.mesh.faces), "seconds": round(seconds, 2),
+               "cut_height_mm": res.report["above_base"]["cut_height_mm"],
+               "open_bottom_up_to_mm": res.report.get("open_bottom_up_to_mm"),
+               "volume_ml": m.volume_ml, "gt_volume_ml": gt.volume_ml,
+               "volume_error_pct": pct(m.volume_ml, gt.volume_ml),
+               "roi_length_mm": m.roi_length_mm, "gt_roi_length_mm": gt.roi_length_mm,
+               "perimeter_error_pct": [pct(a.perimeter_mm, b.perimeter_mm)
+                                       for a, b in zip(m.slices, gt.slices, strict=True)],
+               "perimeter_error_same_heights_pct": [
+                   pct(a.perimeter_mm, b.perimeter_mm)
+                   for a, b in zip(same, gt.slices, strict=True)]}
+        out["runs"].append(run)
+        print(f"dense mesh refine={refine}: {run['faces']} faces, {seconds:.1f} s, ROI volume "
+              f"{m.volume_ml:.2f} mL vs {gt.volume_ml:.2f} mL ({run['volume_error_pct']:+.3f} %)",
+              file=sys.stderr)
+    return out
+
+
 def markdown(results: list[dict[str, Any]]) -> str:
     lines = ["# bench_measure", "",
              "## Measurement of the ground-truth meshes against the analytic phantoms", "",
@@ -138,7 +182,14 @@ def markdown(results: list[dict[str, Any]]) -> str:
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--phantoms", nargs="+", default=list(PARAMETRIC))
+    ap.add_argument("--phantoms", nargs="*", default=list(PARAMETRIC))
+    ap.add_argument("--dense-mesh", type=Path, default=None,
+                    help="a dense mesh (05_dense/mesh.ply) of the synthetic scan --scan")
+    ap.add_argument("--scan", type=Path, default=None,
+                    help="the synthetic scan folder holding ground_truth/limb.ply")
+    ap.add_argument("--roi-length", type=float, default=None,
+                    help="ROI length from the distal end for --dense-mesh (default: the "
+                         "scan's scan.yaml roi)")
     ap.add_argument("--refine", nargs="+", default=["none", "0.5"],
                     help="refine_edge_mm values to try ('none' = no refinement)")
     ap.add_argument("--out", type=Path, default=Path("bench"))
@@ -146,9 +197,28 @@ def main() -> int:
     refines = [None if r == "none" else float(r) for r in args.refine]
     results = [bench_phantom(p, refines) for p in args.phantoms]
     args.out.mkdir(parents=True, exist_ok=True)
-    (args.out / "bench_measure.json").write_text(json.dumps(results, indent=2) + "\n")
-    (args.out / "bench_measure.md").write_text(markdown(results))
-    print(markdown(results))
+    text = markdown(results)
+    doc: dict[str, Any] = {"phantoms": results}
+    if args.dense_mesh is not None:
+        if args.scan is None:
+            ap.error("--dense-mesh needs --scan")
+        dense = bench_dense(args.dense_mesh, args.scan, args.roi_length, refines)
+        doc["dense"] = dense
+        text += "\n## Stage smooth + measure on a dense mesh\n\n" + \
+            f"{dense['dense_mesh']} ({dense['faces']} faces), ROI {dense['roi']} " \
+            "vs the same ROI of the ground truth (perimeters at the ground truth's " \
+            "slice heights)\n\n" + \
+            "| refine_edge_mm | faces | s | cut mm | volume mL | truth mL | error % | " \
+            "perimeter errors % |\n|---|---|---|---|---|---|---|---|\n"
+        for r in dense["runs"]:
+            text += (f"| {r['refine_edge_mm']} | {r['faces']} | {r['seconds']} | "
+                     f"{r['cut_height_mm']:.1f} | {r['volume_ml']:.2f} | {r['gt_volume_ml']:.2f} | "
+                     f"{r['volume_error_pct']:+.3f} | "
+                     f"{' '.join(f'{v:+.2f}' for v in r['perimeter_error_same_heights_pct'])}"
+                     " |\n")
+    (args.out / "bench_measure.json").write_text(json.dumps(doc, indent=2) + "\n")
+    (args.out / "bench_measure.md").write_text(text)
+    print(text)
     return 0
 
 

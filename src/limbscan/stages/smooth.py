@@ -8,6 +8,8 @@ and ``scan.smooth_report``. The mesh work is :func:`limbscan.smoothing.smooth_li
 from __future__ import annotations
 
 import logging
+import os
+import sys
 from typing import Any
 
 from limbscan.config import PipelineConfig, to_dict
@@ -23,6 +25,10 @@ log = logging.getLogger(__name__)
 
 def smooth(scan: ScanFolder, config: PipelineConfig, scan_input: ScanInput) -> dict[str, Any]:
     cfg = config.smooth
+    if "pymeshlab" not in sys.modules:
+        # PyMeshLab's OpenMP reads this when it is loaded (1 thread is fastest on small
+        # shared machines; OMP_WAIT_POLICY=PASSIVE is set by limbscan/__init__.py)
+        os.environ.setdefault("OMP_NUM_THREADS", str(config.runtime.threads))
     src = scan.dense_mesh
     if not src.is_file():
         raise StageError("smooth", f"the dense mesh {src} is missing",
