@@ -29,8 +29,11 @@ def add_parser(sub: argparse._SubParsersAction, common: argparse.ArgumentParser)
                      help="a landmark point (mm, mesh coordinates) the cut plane passes "
                           "through, e.g. the mid-patellar tendon (TT) or BAR (TF)")
     p.add_argument("--axis", choices=("base-normal", "principal"), default="base-normal",
-                   help="limb axis: the mesh's z axis (marker-plane normal; default) or the "
-                        "principal axis of the surface (meshes without a base)")
+                   help="limb axis: the mesh's z axis (default; the mesh is taken to be in "
+                        "the marker frame, z = 0 the base plane, so without an ROI option "
+                        "everything above z = 0 is measured) or the principal axis of the "
+                        "surface (CT or other meshes without a base; heights from the "
+                        "proximal end)")
     p.add_argument("--slices", type=int, default=10, metavar="N",
                    help="number of axial slices (default 10)")
     p.add_argument("--json", type=Path, default=None, metavar="OUT",
