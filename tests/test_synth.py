@@ -68,6 +68,24 @@ def test_analytic_volume_matches_a_much_finer_tessellation(name: str) -> None:
     assert err_fine < abs(coarse.volume / shape.analytic_volume() - 1.0) / 4
 
 
+@pytest.mark.parametrize("name", PARAMETRIC)
+def test_analytic_roi_volume_and_perimeters_match_the_mesh(name: str) -> None:
+    from limbscan.synth.scan import mesh_volume_above
+
+    ph = get_phantom(name)
+    shape = SHAPES[name]
+    for z in (25.0, 90.0, shape.body_mm + 0.5 * shape.cap_mm):
+        above = ph.volume_above(z)
+        assert above is not None
+        assert abs(above / mesh_volume_above(ph.mesh, z) - 1) < 1e-3
+        section = ph.mesh.section(plane_normal=[0, 0, 1], plane_origin=[0, 0, z])
+        assert abs(shape.perimeter_at(z) / section.length - 1) < 1e-3
+    assert ph.volume_above(0.0) == pytest.approx(ph.analytic_volume_mm3)
+    perims = ph.info()["perimeters_mm"]
+    assert perims[0]["z_mm"] == 10.0
+    assert [p["z_mm"] for p in perims] == list(np.arange(10.0, shape.height_mm, 10.0))
+
+
 def test_cone_volume_is_frustum_plus_cap() -> None:
     s = SHAPES["tt-conical"]
     frustum = math.pi * s.body_mm / 3 * (s.r_base_mm**2 + s.r_base_mm * s.r_top_mm + s.r_top_mm**2)

@@ -137,6 +137,66 @@ class ParametricShape:
             volume += extra * self.scale_x * self.scale_y
         return volume
 
+    def volume_below(self, z_cut: float) -> float:
+        """Volume of the continuous solid between the base and the plane z = ``z_cut`` (mm^3)."""
+        zc = min(max(z_cut, 0.0), self.height_mm)
+        r1, p, hb = self.r_base_mm, self.power, self.body_mm
+        d = self.r_top_mm - r1
+        zb = min(zc, hb)
+        t = zb / hb
+        body = math.pi * (r1**2 * zb + 2 * r1 * d * hb * t ** (p + 1) / (p + 1)
+                          + d**2 * hb * t ** (2 * p + 1) / (2 * p + 1))
+        cap = 0.0
+        if zc > hb:
+            a, c, th0 = self.cap_ellipse()
+            z0 = hb - c * math.sin(th0)
+            s0, s1 = math.sin(th0), min(1.0, (zc - z0) / c)
+            cap = math.pi * a**2 * c * ((s1 - s1**3 / 3) - (s0 - s0**3 / 3))
+        volume = (body + cap) * self.scale_x * self.scale_y
+        if self.dent is not None and zc > self.dent.z_low_mm:
+            dent = self.dent
+            w1, w2 = dent.w_integrals()
+
+            def integrand(z: float) -> float:
+                b = float(dent.b(np.array(z)))
+                rho = float(self.rho(np.array(z)))
+                return 0.5 * rho**2 * (-2.0 * dent.depth * b * w1 + dent.depth**2 * b**2 * w2)
+
+            extra, _ = integrate.quad(integrand, dent.z_low_mm, min(zc, dent.z_high_mm),
+                                      epsabs=1e-9, epsrel=1e-13, limit=200)
+            volume += extra * self.scale_x * self.scale_y
+        return volume
+
+    def perimeter_at(self, z: float) -> float:
+        """Length of the cross-section curve at height ``z`` (mm) of the continuous surface."""
+        if not 0.0 <= z < self.height_mm:
+            raise ValueError(f"height {z} mm is outside the phantom (0..{self.height_mm} mm)")
+        if z <= self.body_mm:
+            rho = float(self.rho(np.array(z)))
+        else:
+            a, c, th0 = self.cap_ellipse()
+            z0 = self.body_mm - c * math.sin(th0)
+            rho = a * math.sqrt(max(0.0, 1.0 - ((z - z0) / c) ** 2))
+        dent = self.dent
+        amp = dent.depth * float(dent.b(np.array(z))) if dent is not None else 0.0
+        sx, sy = self.scale_x, self.scale_y
+
+        def speed(phi: float) -> float:
+            if dent is not None and amp > 0:
+                psi = (phi - dent.phi_rad) / 2.0
+                k = dent.sharpness
+                w = math.cos(psi) ** (2 * k)
+                dw = -k * math.cos(psi) ** (2 * k - 1) * math.sin(psi)
+                r, dr = rho * (1 - amp * w), -rho * amp * dw
+            else:
+                r, dr = rho, 0.0
+            dx = sx * (dr * math.cos(phi) - r * math.sin(phi))
+            dy = sy * (dr * math.sin(phi) + r * math.cos(phi))
+            return math.hypot(dx, dy)
+
+        length, _ = integrate.quad(speed, 0.0, 2 * math.pi, epsabs=1e-10, epsrel=1e-12, limit=400)
+        return float(length)
+
     def mesh(self, n_phi: int = 256, dz_mm: float = 1.5, n_cap: int = 64) -> trimesh.Trimesh:
         """A watertight tessellation: rings of ``n_phi`` vertices, a base disc at z = 0 and
         an apex vertex."""
@@ -197,6 +257,7 @@ class Phantom:
     analytic_volume_mm3: float | None
     parameters: dict[str, Any]
     source: str
+    shape: ParametricShape | None = None
 
     @property
     def height_mm(self) -> float:
@@ -207,6 +268,19 @@ class Phantom:
         v = self.mesh.vertices
         low = v[v[:, 2] < 1.0]
         return float(np.hypot(low[:, 0], low[:, 1]).max())
+
+    def volume_above(self, z_cut: float) -> float | None:
+        """Analytic volume above the plane z = ``z_cut`` (None for mesh phantoms)."""
+        if self.shape is None:
+            return None
+        return self.shape.analytic_volume() - self.shape.volume_below(z_cut)
+
+    def perimeters(self, step_mm: float = 10.0) -> list[dict[str, float]]:
+        """Analytic cross-section perimeters every ``step_mm`` along z (empty for mesh phantoms)."""
+        if self.shape is None:
+            return []
+        zs = np.arange(step_mm, self.shape.height_mm, step_mm)
+        return [{"z_mm": float(z), "perimeter_mm": self.shape.perimeter_at(float(z))} for z in zs]
 
     def info(self) -> dict[str, Any]:
         """Facts for ``ground_truth/phantom.json``."""
@@ -219,6 +293,7 @@ class Phantom:
             "mesh_volume_mm3": float(self.mesh.volume),
             "height_mm": self.height_mm,
             "base_radius_mm": self.base_radius_mm,
+            "perimeters_mm": self.perimeters(),
             "units": "mm",
             "frame": "marker frame: base plane z = 0, limb along +z, distal end at the top",
         }
@@ -230,7 +305,8 @@ def _parametric(name: str) -> Phantom:
     a, c, th0 = shape.cap_ellipse()
     params["cap_ellipse"] = {"a_mm": a, "c_mm": c, "theta0_rad": th0}
     return Phantom(name=name, limb=shape.limb, mesh=shape.mesh(),
-                   analytic_volume_mm3=shape.analytic_volume(), parameters=params, source="parametric")
+                   analytic_volume_mm3=shape.analytic_volume(), parameters=params, source="parametric",
+                   shape=shape)
 
 
 def _boundary_vertices(mesh: trimesh.Trimesh) -> np.ndarray:

@@ -25,6 +25,7 @@ from pathlib import Path
 from typing import Any, Literal
 
 import numpy as np
+import trimesh
 import yaml
 
 from limbscan.errors import InputError
@@ -190,6 +191,12 @@ def scan_yaml(phantom: Phantom, cfg: SynthConfig, layout: mb.MarkerLayout, seed:
     return yaml.safe_dump(data, sort_keys=False)
 
 
+def mesh_volume_above(mesh: trimesh.Trimesh, z_cut: float) -> float:
+    """Volume of a closed mesh above the plane z = ``z_cut`` (capped slice)."""
+    part = trimesh.intersections.slice_mesh_plane(mesh, [0.0, 0.0, 1.0], [0.0, 0.0, z_cut], cap=True)
+    return float(part.volume)
+
+
 def roi_height_mm(phantom: Phantom) -> float:
     """Cut plane of the clinical ROI above the base (the ROI runs to the distal end)."""
     return 25.0 if phantom.limb == "TT" else 35.0
@@ -294,7 +301,9 @@ def _render_into(tmp: Path, phantom: Phantom, phantom_name: str, cfg: SynthConfi
                                      "frames": [r.to_json(camera.K) for r in records]})
     write_json(gt / "markers.json", layout.to_json())
     info = phantom.info()
-    info["roi_height_mm"] = roi_height_mm(phantom)
+    roi_z = roi_height_mm(phantom)
+    info["roi"] = {"height_mm": roi_z, "analytic_volume_mm3": phantom.volume_above(roi_z),
+                   "mesh_volume_mm3": mesh_volume_above(phantom.mesh, roi_z)}
     write_json(gt / "phantom.json", info)
     total = time.perf_counter() - t0
     summary = {"phantom": phantom_name, "preset": preset, "seed": seed,
