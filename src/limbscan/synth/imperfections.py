@@ -36,15 +36,17 @@ def apply_motion_blur(img: np.ndarray, length_px: float, angle_rad: float) -> np
 def apply_exposure_and_noise(img: np.ndarray, gain: float, rng: np.random.Generator | None,
                              read_sigma: float, shot_scale: float) -> np.ndarray:
     """Scale the linear intensity by ``gain`` and add Gaussian read and shot noise (in 8-bit
-    units); returns uint8."""
-    f = img.astype(np.float32)
-    if gain != 1.0:
-        lin = (f / 255.0) ** 2.2 * gain
-        f = 255.0 * np.clip(lin, 0.0, 1.0) ** (1 / 2.2)
-    if rng is not None and (read_sigma > 0 or shot_scale > 0):
-        sigma = np.sqrt(read_sigma**2 + shot_scale * f)
-        f = f + sigma * rng.standard_normal(f.shape, dtype=np.float32)
-    return np.clip(np.rint(f), 0, 255).astype(np.uint8)
+    units); returns uint8. Per-value look-up tables keep this cheap at 4K."""
+    levels = np.arange(256, dtype=np.float64)
+    exposed = 255.0 * np.clip((levels / 255.0) ** 2.2 * gain, 0.0, 1.0) ** (1 / 2.2)
+    if rng is None or (read_sigma <= 0 and shot_scale <= 0):
+        return np.clip(np.rint(exposed), 0, 255).astype(np.uint8)[img]
+    sigma = np.sqrt(read_sigma**2 + shot_scale * exposed).astype(np.float32)
+    f = exposed.astype(np.float32)[img]
+    f += sigma[img] * rng.standard_normal(img.shape, dtype=np.float32)
+    np.rint(f, out=f)
+    np.clip(f, 0, 255, out=f)
+    return f.astype(np.uint8)
 
 
 class DistortionMap:
