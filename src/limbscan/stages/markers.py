@@ -161,7 +161,13 @@ def build_report(m: aruco.MarkerMap, sol: aruco.MapSolution, frames: list[Path],
     frame_rms = {n: res.frame_rms(n) for n in m.cameras}
     corners = np.concatenate([m.tag_corners(i) for i in sorted(m.tags)])
     sides = np.array(list(free_sides.values()))
-    rejected = {p.name: "no markers detected" for p in frames if not observations.get(p.name)}
+    rejected = {}
+    for p in frames:
+        if not observations.get(p.name):
+            rej = detection_rejects.get(p.name, [])
+            rejected[p.name] = (f"all {len(rej)} detections rejected: "
+                                f"{'; '.join(sorted({r['reason'] for r in rej}))}" if rej
+                                else "no markers detected")
     rejected.update({n: r for n, r in sol.rejected_frames.items() if n not in m.cameras})
     for n in observations:
         if observations[n] and n not in m.cameras and n not in rejected:
