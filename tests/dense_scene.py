@@ -1,4 +1,5 @@
-"""A small analytic test scene for the dense backend: a textured ellipsoid seen from rings of cameras.
+"""A small analytic test scene for the dense backend: a textured half-ellipsoid dome standing on
+the plane z = 0 (like a limb on its base), seen from rings of cameras.
 
 Rendered by exact ray-ellipsoid intersection (vectorised numpy, 2x2 supersampling),
 so images, masks and ground truth need no renderer and no data files.
@@ -11,8 +12,9 @@ import trimesh
 
 from limbscan.dense.views import View
 
-CENTER = np.array([3.0, -2.0, 70.0])
-AXES = np.array([45.0, 38.0, 64.0])
+CENTER = np.array([3.0, -2.0, 0.0])
+AXES = np.array([45.0, 38.0, 110.0])
+TARGET = np.array([3.0, -2.0, 50.0])
 
 
 def _texture(p: np.ndarray, rng_seed: int = 7) -> np.ndarray:
@@ -61,6 +63,7 @@ def render(K: np.ndarray, R: np.ndarray, t: np.ndarray, w: int, h: int, ss: int 
             hit = disc > 0
             s = np.where(hit, (-b - np.sqrt(np.maximum(disc, 0))) / (2 * a), 0)
             p = C + s[:, None] * d
+            hit &= p[:, 2] >= 0.0
             n = (p - CENTER) / AXES**2
             n /= np.linalg.norm(n, axis=1, keepdims=True)
             shade = 0.35 + 0.65 * np.clip(n @ light, 0, 1)
@@ -78,7 +81,7 @@ def render(K: np.ndarray, R: np.ndarray, t: np.ndarray, w: int, h: int, ss: int 
 def scene_views(w: int = 320, h: int = 240, f: float = 330.0, per_ring: int = 16,
                 elevations: tuple[float, ...] = (10.0, 35.0, 62.0), dist: float = 430.0) -> list[View]:
     K = np.array([[f, 0, (w - 1) / 2], [0, f, (h - 1) / 2], [0, 0, 1.0]])
-    target = CENTER.copy()
+    target = TARGET.copy()
     views = []
     for ei, el in enumerate(elevations):
         for k in range(per_ring):
@@ -94,4 +97,4 @@ def scene_views(w: int = 320, h: int = 240, f: float = 330.0, per_ring: int = 16
 def ground_truth_mesh() -> trimesh.Trimesh:
     m = trimesh.creation.icosphere(subdivisions=6)
     m.vertices = m.vertices * AXES + CENTER
-    return m
+    return m.slice_plane([0.0, 0.0, 0.0], [0.0, 0.0, 1.0])

@@ -35,12 +35,13 @@ def limb_silhouette(view: View, limb_points: F32, grow_px: int = 2, close_px: in
     flat, inside = pixel_index(u, v, w, h)
     hit = np.zeros(h * w, np.uint8)
     hit[flat[inside & (z > 0)]] = 1
-    m = hit.reshape(h, w)
+    m = np.asarray(hit.reshape(h, w), dtype=np.uint8)
     if grow_px > 0:
-        m = cv2.dilate(m, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * grow_px + 1,) * 2))
+        disc = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * grow_px + 1, 2 * grow_px + 1))
+        m = np.asarray(cv2.dilate(m, disc), dtype=np.uint8)
     if close_px > 0:
-        m = cv2.morphologyEx(m, cv2.MORPH_CLOSE,
-                             cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (close_px, close_px)))
+        m = np.asarray(cv2.morphologyEx(m, cv2.MORPH_CLOSE, cv2.getStructuringElement(
+            cv2.MORPH_ELLIPSE, (close_px, close_px))), dtype=np.uint8)
     return fill_holes(m > 0) & view.mask
 
 

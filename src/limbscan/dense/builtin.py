@@ -172,8 +172,15 @@ def reconstruct(views: list[View], params: BuiltinParams | None = None) -> Dense
     if limb_pts.shape[1] < 100:
         raise StageError("dense", f"only {limb_pts.shape[1]} consistent depths above the base",
                          "check the masks (they must cover the limb) and the camera poses")
-    limb_masks = [limb_silhouette(v, limb_pts) for v in carve]
-    sil = sil_obj.with_upper(limb_masks, p.limb_above_mm + 3.0)
+    # Silhouettes from the points plus their vertical shadow down to the split: where depths are
+    # missing low on the limb this keeps the carving conservative (a limb stands on its base).
+    sub = limb_pts[:, :: max(1, limb_pts.shape[1] // 60000)]
+    z_split = p.limb_above_mm + 3.0
+    shadow = [sub] + [np.stack([sub[0], sub[1], z_split + (sub[2] - z_split) * f]).astype(np.float32)
+                      for f in (0.0, 0.25, 0.5, 0.75)]
+    sil_pts = np.ascontiguousarray(np.concatenate([limb_pts, *shadow[1:]], axis=1))
+    limb_masks = [limb_silhouette(v, sil_pts) for v in carve]
+    sil = sil_obj.with_upper(limb_masks, z_split)
     lo_q = np.percentile(limb_pts, 0.2, axis=1)
     hi_q = np.percentile(limb_pts, 99.8, axis=1)
     pad = p.band_in_mm / 2 + 4 * p.voxel_mm
@@ -187,15 +194,18 @@ def reconstruct(views: list[View], params: BuiltinParams | None = None) -> Dense
     # ---- fusion
     t4 = time.perf_counter()
     trunc = p.trunc_voxels * p.voxel_mm
-    tsdf, weight = integrate(band, depths, trunc)
-    hull_d = sil.distance(band.points, cutoff=trunc)
-    box_d = box.distance(band.points)
+    act = np.ascontiguousarray(band.points[:, band.active])
+    tsdf, weight = integrate(act, depths, trunc)
+    hull_d = sil.distance(act, cutoff=trunc)
+    box_d = box.distance(act)
     fused = np.where(weight > 0, tsdf, np.minimum(hull_d, trunc)).astype(np.float32)
-    sdf = np.maximum(np.maximum(fused, hull_d), box_d)
+    sdf_act = np.maximum(np.maximum(fused, hull_d), box_d)
     # Nothing is carved deeper than the band: keeps the surface closed inside the volume.
-    deep = (hull_d < -p.band_in_mm) & (band.points[2] > sil.z_split)
-    sdf[deep] = np.minimum(sdf[deep], -p.voxel_mm)
-    sdf[~np.isfinite(sdf)] = trunc
+    deep = (hull_d < -p.band_in_mm) & (act[2] > sil.z_split)
+    sdf_act[deep] = np.minimum(sdf_act[deep], -p.voxel_mm)
+    sdf_act[~np.isfinite(sdf_act)] = trunc
+    sdf = np.full(band.points.shape[1], -trunc, np.float32)
+    sdf[band.active] = sdf_act
     # Exact zeros at voxel centres make degenerate marching-cubes triangles.
     sdf[np.abs(sdf) < 1e-4 * p.voxel_mm] = 1e-4 * p.voxel_mm
     times["fusion_s"] = time.perf_counter() - t4
@@ -233,6 +243,7 @@ def reconstruct(views: list[View], params: BuiltinParams | None = None) -> Dense
         "box_mm": [box.lo.tolist(), box.hi.tolist()],
         "voxel_mm": p.voxel_mm,
         "band_voxels": int(band.points.shape[1]),
+        "band_voxels_active": int(band.active.sum()),
         "observed_voxel_fraction": float((weight > 0).mean()) if len(weight) else 0.0,
         "mesh_vertices": len(mesh.vertices),
         "mesh_faces": len(mesh.faces),

@@ -139,6 +139,8 @@ class Band:
     """B x 3 integer block coordinates."""
     points: F32
     """3 x (B*512) voxel centres, block-major, local order z, y, x as Open3D stores them."""
+    active: NDArray[np.bool_]
+    """Voxels of the band proper (the others lie deep inside the hull)."""
 
 
 def make_band(sil: Silhouettes, box: Box, voxel: float, band_in_mm: float) -> Band:
@@ -151,27 +153,31 @@ def make_band(sil: Silhouettes, box: Box, voxel: float, band_in_mm: float) -> Ba
     centres = np.ascontiguousarray(((bc.astype(np.float64) + 0.5) * bsize - 0.5 * voxel).T.astype(np.float32))
     radius = 0.5 * np.sqrt(3.0) * bsize + voxel
     d = np.maximum(sil.distance(centres, cutoff=2 * radius), box.distance(centres))
-    sel = (d <= radius) & (d >= -band_in_mm - radius)
+    near = (d <= radius) & (d >= -band_in_mm - radius)
     if sil.upper is not None:
         # Below the split the silhouettes include the base: keep the whole slab.
-        sel |= (d <= radius) & (centres[2] <= sil.z_split + radius)
+        near |= (d <= radius) & (centres[2] <= sil.z_split + radius)
+    # Blocks deep inside are allocated too (marching cubes needs closed neighbourhoods),
+    # but they are simply "inside": nothing is computed for them.
+    sel = d <= radius
     blocks = bc[sel]
+    active = np.repeat(near[sel], BLOCK ** 3)
     # Local voxel order inside a block: Open3D stores [z][y][x].
     lz, ly, lx = np.meshgrid(np.arange(BLOCK), np.arange(BLOCK), np.arange(BLOCK), indexing="ij")
     local = np.stack([lx.ravel(), ly.ravel(), lz.ravel()], axis=1)
     idx = (blocks[:, None, :] * BLOCK + local[None, :, :]).reshape(-1, 3)
-    return Band(voxel, blocks, np.ascontiguousarray((idx.astype(np.float32) * np.float32(voxel)).T))
+    return Band(voxel, blocks, np.ascontiguousarray((idx.astype(np.float32) * np.float32(voxel)).T), active)
 
 
-def integrate(band: Band, depths: list[DepthMap], trunc_mm: float
+def integrate(points: F32, depths: list[DepthMap], trunc_mm: float
               ) -> tuple[NDArray[np.float32], NDArray[np.float32]]:
-    """Mean truncated signed distance (mm) of the band voxels over the depth maps, and weights."""
-    n = band.points.shape[1]
+    """Mean truncated signed distance (mm) of voxels (3 x N) over the depth maps, and weights."""
+    n = points.shape[1]
     acc = np.zeros(n, np.float32)
     wsum = np.zeros(n, np.float32)
     tr = np.float32(trunc_mm)
     for dm in progress(depths, "fusing depth maps"):
-        u, v, z = dm.project(band.points)
+        u, v, z = dm.project(points)
         d, _inside = sample_depth(dm, u, v)
         sdf = d - z
         ok = (d > 0) & (sdf > -tr)

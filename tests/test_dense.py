@@ -1,0 +1,220 @@
+"""Stage E `dense`: backend selection, OpenMVS command lines, the built-in backend end to end
+on an analytic textured scene, and one-line errors for bad inputs."""
+
+from __future__ import annotations
+
+import json
+import os
+import stat
+from pathlib import Path
+
+import cv2
+import numpy as np
+import open3d as o3d
+import pytest
+import trimesh
+from scipy.spatial.transform import Rotation
+
+from dense_scene import ground_truth_mesh, scene_views
+from limbscan.config import PipelineConfig, build_config
+from limbscan.dense import openmvs
+from limbscan.dense.builtin import BuiltinParams, reconstruct
+from limbscan.dense.views import View, select_pairs, select_references
+from limbscan.errors import LimbscanError, MissingToolError, StageError
+from limbscan.inputs import inspect_folder
+from limbscan.scanfolder import ScanFolder
+from limbscan.stages.dense import reconstruct_dense
+
+
+@pytest.fixture(scope="module")
+def views() -> list[View]:
+    return scene_views(w=256, h=192, f=265.0, per_ring=12)
+
+
+def _distances(points: np.ndarray, mesh: trimesh.Trimesh) -> np.ndarray:
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(o3d.core.Tensor(mesh.vertices.astype(np.float32)),
+                        o3d.core.Tensor(mesh.faces.astype(np.uint32)))
+    return scene.compute_distance(o3d.core.Tensor(points.astype(np.float32))).numpy()
+
+
+# ------------------------------------------------------------------ backend selection
+def test_choose_backend() -> None:
+    assert openmvs.choose_backend("auto", openmvs_available=False) == "builtin"
+    assert openmvs.choose_backend("auto", openmvs_available=True) == "openmvs"
+    assert openmvs.choose_backend("builtin", openmvs_available=True) == "builtin"
+    assert openmvs.choose_backend("openmvs", openmvs_available=True) == "openmvs"
+    with pytest.raises(MissingToolError) as err:
+        openmvs.choose_backend("openmvs", openmvs_available=False)
+    line = err.value.one_line()
+    assert "\n" not in line and "DensifyPointCloud" in line and "OPENMVS_BIN" in line
+
+
+def _fake_tools(folder: Path) -> None:
+    folder.mkdir(parents=True, exist_ok=True)
+    for name in openmvs.TOOLS:
+        p = folder / name
+        p.write_text("#!/bin/sh\necho 'OpenMVS x64 v2.3.0'\n")
+        p.chmod(p.stat().st_mode | stat.S_IXUSR)
+
+
+def test_find_openmvs_via_env(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setenv("PATH", str(tmp_path / "empty"))
+    monkeypatch.delenv("OPENMVS_BIN", raising=False)
+    assert openmvs.find_openmvs(required=False) is None
+    with pytest.raises(MissingToolError):
+        openmvs.find_openmvs(required=True)
+    _fake_tools(tmp_path / "bin")
+    monkeypatch.setenv("OPENMVS_BIN", str(tmp_path / "bin"))
+    found = openmvs.find_openmvs(required=True)
+    assert found is not None and set(found) == set(openmvs.TOOLS)
+    assert openmvs.tool_version(found["DensifyPointCloud"]) == "2.3.0"
+
+
+def test_openmvs_command_lines(tmp_path: Path) -> None:
+    job = openmvs.OpenMVSJob(tmp_path / "mvs", resolution_level=2, max_resolution=1600, threads=3)
+    iface = openmvs.interface_command(Path("/opt/InterfaceCOLMAP"), job)
+    assert iface[:5] == ["/opt/InterfaceCOLMAP", "-i", str(job.colmap_dir), "-o", str(job.scene)]
+    assert iface[iface.index("--image-folder") + 1] == str(job.images_dir)
+    dens = openmvs.densify_command(Path("DensifyPointCloud"), job)
+    opts = dict(zip(dens[1::2], dens[2::2], strict=False))
+    assert opts["-i"] == str(job.scene) and opts["-o"] == str(job.dense_scene)
+    assert opts["--resolution-level"] == "2" and opts["--max-resolution"] == "1600"
+    assert opts["--mask-path"] == str(job.masks_dir) and opts["--ignore-mask-label"] == "0"
+    assert opts["--max-threads"] == "3"
+    mesh = openmvs.mesh_command(Path("ReconstructMesh"), job)
+    assert mesh[mesh.index("-i") + 1] == str(job.dense_scene)
+    assert all(isinstance(a, str) for a in iface + dens + mesh)
+
+
+def test_forcing_openmvs_without_binaries_is_one_line(tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+                                                      ) -> None:
+    monkeypatch.setenv("PATH", str(tmp_path / "empty"))
+    monkeypatch.delenv("OPENMVS_BIN", raising=False)
+    folder, scan, _ = _scan_folder(tmp_path, [])
+    config = build_config("ci", scan_overrides={"dense": {"backend": "openmvs"}})
+    with pytest.raises(MissingToolError) as err, scan.building("dense"):
+        reconstruct_dense(scan, config, inspect_folder(folder))
+    assert "\n" not in err.value.one_line() and "openmvs" in err.value.one_line().lower()
+
+
+@pytest.mark.skipif(openmvs.find_openmvs(required=False) is None, reason="OpenMVS binaries not installed")
+def test_openmvs_backend_end_to_end(tmp_path: Path, views: list[View]) -> None:
+    folder, scan, _ = _scan_folder(tmp_path, views)
+    config = build_config("ci", scan_overrides={"dense": {"backend": "openmvs"}})
+    with scan.building("dense"):
+        summary = reconstruct_dense(scan, config, inspect_folder(folder))
+    assert summary["backend"] == "openmvs"
+    mesh = trimesh.load(str(scan.dense_mesh), force="mesh")
+    assert np.sqrt(np.mean(_distances(mesh.vertices, ground_truth_mesh()) ** 2)) < 1.5
+
+
+# ------------------------------------------------------------------ view selection
+def test_references_and_pairs(views: list[View]) -> None:
+    target = np.array([3.0, -2.0, 50.0])
+    refs = select_references(views, 12, target)
+    assert len(set(refs)) == 12
+    rings = {views[i].name.split("_")[0] for i in refs}
+    assert rings == {"v0", "v1", "v2"}  # spread over all heights
+    pairs = select_pairs(views, refs, target, per_ref=2)
+    assert len(pairs) >= 20
+    for p in pairs:
+        assert 6.0 <= p.angle_deg <= 30.0 and p.ref != p.src
+
+
+# ------------------------------------------------------------------ built-in backend
+def test_builtin_reconstructs_scene_accurately(views: list[View]) -> None:
+    params = BuiltinParams(num_views=12, carve_views=36, voxel_mm=1.0, limb_above_mm=8.0)
+    result = reconstruct(views, params)
+    mesh = result.mesh
+    assert mesh.is_watertight
+    gt = ground_truth_mesh()
+    upper = mesh.vertices[mesh.vertices[:, 2] > 2.0]
+    d = _distances(upper, gt)
+    rmse = float(np.sqrt(np.mean(d ** 2)))
+    assert rmse < 0.6, rmse
+    assert np.percentile(d, 99) < 2.0
+    # The whole dome above the base is covered: no holes.
+    gt_pts = gt.vertices[gt.vertices[:, 2] > 2.0]
+    assert _distances(gt_pts, mesh).max() < 2.0
+    rep = result.report
+    assert rep["depth_maps"] >= 12 and rep["points"] > 10_000 and rep["watertight"]
+    assert set(rep["times_s"]) >= {"hull_s", "depth_s", "filter_s", "fusion_s", "mesh_s", "total_s"}
+
+
+def test_builtin_rejects_bad_views(views: list[View]) -> None:
+    with pytest.raises(StageError) as err:
+        reconstruct(views[:2])
+    assert "posed views" in err.value.one_line()
+    empty = [View(v.name, v.image, np.zeros_like(v.mask), v.K, v.R, v.t) for v in views[:6]]
+    with pytest.raises(StageError) as err:
+        reconstruct(empty)
+    assert "mask" in err.value.one_line() and "\n" not in err.value.one_line()
+
+
+# ------------------------------------------------------------------ stage wrapper
+CAMERA_YAML = "model: PINHOLE\nwidth: {w}\nheight: {h}\nfx: {f}\nfy: {f}\ncx: {cx}\ncy: {cy}\n"
+
+
+def _write_model(model: Path, views: list[View]) -> None:
+    model.mkdir(parents=True, exist_ok=True)
+    w, h = views[0].size if views else (256, 192)
+    K = views[0].K if views else np.array([[265.0, 0, 127.5], [0, 265.0, 95.5], [0, 0, 1]])
+    (model / "cameras.txt").write_text(f"1 PINHOLE {w} {h} {K[0, 0]} {K[1, 1]} {K[0, 2]} {K[1, 2]}\n")
+    lines = []
+    for i, v in enumerate(views, 1):
+        x, y, z, qw = Rotation.from_matrix(v.R).as_quat()
+        lines.append(f"{i} {qw} {x} {y} {z} {v.t[0]} {v.t[1]} {v.t[2]} 1 {v.name}.png\n\n")
+    (model / "images.txt").write_text("".join(lines))
+    (model / "points3D.txt").write_text("")
+
+
+def _scan_folder(tmp_path: Path, views: list[View], empty_masks: bool = False
+                 ) -> tuple[Path, ScanFolder, PipelineConfig]:
+    folder = tmp_path / "scan"
+    folder.mkdir(parents=True)
+    (folder / "video.mp4").write_bytes(b"\x00\x00\x00\x18ftypmp42" + bytes(range(64)))
+    (folder / "camera.yaml").write_text(CAMERA_YAML.format(w=256, h=192, f=265.0, cx=127.5, cy=95.5))
+    scan = ScanFolder(folder, tmp_path / "work")
+    scan.create()
+    sfm = scan.final_stage_dir("sfm")
+    _write_model(sfm / "sparse", views)
+    (sfm / "images").mkdir(parents=True)
+    (sfm / "masks").mkdir(parents=True)
+    for v in views:
+        cv2.imwrite(str(sfm / "images" / f"{v.name}.png"), v.image)
+        m = np.zeros_like(v.mask) if empty_masks else v.mask
+        cv2.imwrite(str(sfm / "masks" / f"{v.name}.png"), m.astype(np.uint8) * 255)
+    return folder, scan, build_config("ci")
+
+
+def test_stage_end_to_end(tmp_path: Path, views: list[View], monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.delenv("OPENMVS_BIN", raising=False)
+    monkeypatch.setenv("PATH", os.defpath)
+    folder, scan, _ = _scan_folder(tmp_path, views)
+    config = build_config("ci", scan_overrides={"dense": {"backend": "auto", "num_views": 12,
+                                                     "carve_views": 36}})
+    with scan.building("dense"):
+        summary = reconstruct_dense(scan, config, inspect_folder(folder))
+    assert summary["backend"] == "builtin" and summary["watertight"]
+    report = json.loads(scan.dense_report.read_text())
+    assert report["views_in"] == len(views) and report["peak_memory_mb"] > 0
+    mesh = trimesh.load(str(scan.dense_mesh), force="mesh")
+    assert mesh.is_watertight
+    d = _distances(mesh.vertices[mesh.vertices[:, 2] > 2.0], ground_truth_mesh())
+    assert np.sqrt(np.mean(d ** 2)) < 0.6
+    cloud = trimesh.load(str(scan.dense_points))
+    assert len(cloud.vertices) == report["points"]
+    previews = sorted(scan.dense_previews_dir.glob("*_depth.png"))
+    assert 1 <= len(previews) <= 4
+
+
+def test_stage_errors(tmp_path: Path, views: list[View]) -> None:
+    folder, scan, config = _scan_folder(tmp_path / "a", [])
+    with pytest.raises(StageError) as err, scan.building("dense"):
+        reconstruct_dense(scan, config, inspect_folder(folder))
+    assert "no registered images" in err.value.one_line()
+    folder, scan, config = _scan_folder(tmp_path / "b", views[:8], empty_masks=True)
+    with pytest.raises(LimbscanError) as err2, scan.building("dense"):
+        reconstruct_dense(scan, config, inspect_folder(folder))
+    assert "mask" in err2.value.one_line() and "\n" not in err2.value.one_line()
