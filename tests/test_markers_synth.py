@@ -1,0 +1,75 @@
+"""Stage `markers` end to end on a `limbscan synth` scan, against its ground truth.
+
+The frames are decoded from the scan's video at ground-truth indices (every 5th,
+about 40 frames, like the ci preset's frame selection) and the real stage runs on
+them; the figures are the issue's targets.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import av
+import cv2
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from limbscan.config import PipelineConfig
+from limbscan.fileio import read_json, write_json
+from limbscan.inputs import ScanInput, inspect_folder
+from limbscan.runner import Stage, run_pipeline
+from limbscan.scanfolder import ScanFolder
+
+
+@pytest.mark.slow
+def test_markers_on_synth_scan(synth_scan: Callable[..., Path], tmp_path: Path) -> None:
+    folder = synth_scan("tt-conical", "ci", 0)
+    truth_m = read_json(folder / "ground_truth" / "markers.json")
+    truth_c = {f["index"]: f for f in read_json(folder / "ground_truth" / "cameras.json")["frames"]}
+    wanted = {i for i in truth_c if i % 5 == 0}
+    images: dict[int, np.ndarray] = {}
+    with av.open(str(folder / "video.mp4")) as c:
+        for k, frame in enumerate(c.decode(c.streams.video[0])):
+            if k in wanted:
+                images[k] = frame.to_ndarray(format="bgr24")
+    scan_input: ScanInput = inspect_folder(folder)
+
+    def frames(scan: ScanFolder, config: PipelineConfig, si: ScanInput) -> dict[str, Any]:
+        scan.frames_dir.mkdir(parents=True)
+        for i, img in images.items():
+            cv2.imwrite(str(scan.frame_path(i)), img)
+        write_json(scan.frames_camera, si.camera.to_yaml_dict())
+        return {}
+
+    scan = ScanFolder(folder, tmp_path / "work")
+    run_pipeline(scan, PipelineConfig(), scan_input,
+                 stages=(Stage("frames", frames, ("frames",)),
+                         Stage("markers", "limbscan.stages.markers:map_markers", ("markers",))))
+    mp = read_json(scan.marker_map)
+    assert mp["size_mm"] == truth_m["size_mm"]
+    ids = sorted(mp["markers"], key=int)
+    assert ids == sorted(truth_m["markers"], key=int)
+    est = np.concatenate([np.array(mp["markers"][i]["corners_mm"]) for i in ids])
+    ref = np.concatenate([np.array(truth_m["markers"][i]) for i in ids])
+    # rigid (no scale) alignment, and the similarity scale
+    cs, cr = est.mean(0), ref.mean(0)
+    U, _, Vt = np.linalg.svd((est - cs).T @ (ref - cr))
+    R = Vt.T @ np.diag([1, 1, np.sign(np.linalg.det(Vt.T @ U.T))]) @ U.T
+    aligned = (est - cs) @ R.T + cr
+    assert np.sqrt(np.mean(np.sum((aligned - ref) ** 2, axis=1))) <= 0.05
+    scale = np.sum(((est - cs) @ R.T) * (ref - cr)) / np.sum((est - cs) ** 2)
+    assert abs(scale - 1) <= 0.0005
+    cams = read_json(scan.marker_cameras)["frames"]
+    assert len(cams) >= 0.8 * len(images)
+    centre, rot = [], []
+    for name, cam in cams.items():
+        g = truth_c[int(name[6:12])]
+        Re, te, Rg, tg = (np.array(cam["R"]), np.array(cam["t"]), np.array(g["R"]), np.array(g["t"]))
+        centre.append(np.linalg.norm(-Re.T @ te + Rg.T @ tg))
+        rot.append(np.rad2deg(Rotation.from_matrix(Re @ Rg.T).magnitude()))
+        assert cam["rms_px"] < 1.0
+    assert np.median(centre) <= 0.5
+    assert np.median(rot) <= 0.1
