@@ -171,6 +171,17 @@ def test_ippe_returns_both_solutions_best_first() -> None:
     assert np.allclose(cands[0][0], T, atol=1e-6)
 
 
+def test_single_ambiguous_tag_is_not_registered() -> None:
+    m = aruco.MarkerMap(SIZE, {0: np.eye(4), 1: aruco.pose_matrix(np.eye(3), [40.0, 0.0, 0.0])}, {})
+    R, t = look_at(np.array([0.0, 0.0, 900.0]), np.zeros(3), up=(0.0, 1.0, 0.0))
+    T = aruco.pose_matrix(R, t)
+    frontal = {0: aruco.project(K, T, m.tag_corners(0))}  # far and frontal: the IPPE flip fits too
+    assert aruco._camera_from_map(frontal, m, K) is None
+    both = {i: aruco.project(K, T, m.tag_corners(i)) for i in (0, 1)}
+    T_est = aruco._camera_from_map(both, m, K)
+    assert T_est is not None and np.allclose(T_est, T, atol=1e-4)
+
+
 def test_marker_frame_definition() -> None:
     centres = ring([4, 7, 9, 12, 20], radius=50.0, phase=0.3)
     rng = np.random.default_rng(5)

@@ -357,15 +357,23 @@ def tag_groups(observations: Mapping[str, FrameObservations]) -> list[list[int]]
     return sorted((sorted(g) for g in groups.values()), key=lambda g: (-len(g), g[0]))
 
 
-def _camera_from_map(tags_seen: FrameObservations, m: MarkerMap, K: np.ndarray) -> np.ndarray | None:
+def _camera_from_map(tags_seen: FrameObservations, m: MarkerMap, K: np.ndarray,
+                     single_tag_ratio: float = 3.0) -> np.ndarray | None:
     """Multi-tag PnP of one image against the tags already in the map.
 
     Candidates come from every known tag's two IPPE solutions; the one with the lowest
     reprojection error over all known corners seeds a Levenberg-Marquardt refinement.
+    An image seeing a single mapped tag whose two IPPE solutions fit within a factor
+    ``single_tag_ratio`` of each other is ambiguous and not registered (None).
     """
     known = [i for i in tags_seen if i in m.tags]
     if not known:
         return None
+    if len(known) == 1:
+        # one square: its two IPPE poses may fit equally well (the flip ambiguity)
+        cands = tag_pose_candidates(tags_seen[known[0]], K, m.size_mm)
+        if len(cands) == 2 and cands[1][1] < single_tag_ratio * max(cands[0][1], 0.05):
+            return None
     obj = np.concatenate([m.tag_corners(i) for i in known])
     img = np.concatenate([tags_seen[i] for i in known])
     best: tuple[float, np.ndarray] | None = None
@@ -436,16 +444,24 @@ def build_map(observations: Mapping[str, FrameObservations], K: np.ndarray, size
     if refined is not None:
         m.cameras[seed] = refined
     remaining = set(frames) - {seed}
+    deferred: dict[str, int] = {}  # image -> mapped tags it saw when it could not be registered
+
+    def overlap(n: str) -> tuple[int, int, str]:
+        return (sum(1 for i in frames[n] if i in m.tags), len(frames[n]), n)
+
     while remaining:
-        def overlap(n: str) -> tuple[int, int, str]:
-            return (sum(1 for i in frames[n] if i in m.tags), len(frames[n]), n)
-        nxt = max(remaining, key=overlap)
+        # images that failed are retried only once the map shows them more tags
+        ready = [n for n in remaining if n not in deferred or overlap(n)[0] > deferred[n]]
+        if not ready:
+            break
+        nxt = max(ready, key=overlap)
         if overlap(nxt)[0] == 0:
             break
-        remaining.discard(nxt)
         T = _camera_from_map(frames[nxt], m, K)
         if T is None:
+            deferred[nxt] = overlap(nxt)[0]
             continue
+        remaining.discard(nxt)
         m.cameras[nxt] = T
         for i, c in frames[nxt].items():
             if i not in m.tags:

@@ -121,7 +121,7 @@ def map_markers(scan: ScanFolder, config: PipelineConfig, scan_input: ScanInput)
 
     free_sides = aruco.free_side_lengths(m, usable, K)
     write_json(scan.marker_map, map_json(m))
-    write_json(scan.marker_cameras, cameras_json(m, sol, usable))
+    write_json(scan.marker_cameras, cameras_json(m, sol, usable, sigmas))
     report = build_report(m, sol, frames, observations, detection_rejects, free_sides, spec.dictionary,
                           str(camera_path))
     write_json(scan.markers_report, report)
@@ -142,14 +142,17 @@ def map_json(m: aruco.MarkerMap) -> dict[str, Any]:
 
 
 def cameras_json(m: aruco.MarkerMap, sol: aruco.MapSolution,
-                 observations: dict[str, aruco.FrameObservations]) -> dict[str, Any]:
+                 observations: dict[str, aruco.FrameObservations],
+                 sigmas: dict[str, dict[int, float]]) -> dict[str, Any]:
     frames = {}
     for name in sorted(m.cameras):
         T = m.cameras[name]
         frames[name] = {"R": T[:3, :3].round(9).tolist(), "t": T[:3, 3].round(5).tolist(),
                         "n_tags": sum(1 for i in observations[name] if i in m.tags
                                       and (name, i) in sol.residuals.per_observation),
-                        "rms_px": round(sol.residuals.frame_rms(name), 4)}
+                        "rms_px": round(sol.residuals.frame_rms(name), 4),
+                        "edge_sigma_px": round(float(np.median([sigmas[name][i] for i in observations[name]
+                                                                if i in sigmas.get(name, {})] or [0.0])), 4)}
     return {"frames": frames}
 
 
