@@ -371,15 +371,17 @@ def load_mesh_phantom(path: Path) -> Phantom:
     section = cut.vertices[np.abs(cut.vertices[:, 2] - z_cut) < 1e-6]
     centre = section[:, :2].mean(axis=0) if len(section) else cut.vertices[:, :2].mean(axis=0)
     cut.apply_translation([-centre[0], -centre[1], -z_cut])
-    phantom = Phantom(name=f"mesh:{path.name}", limb="TT", mesh=cut, analytic_volume_mm3=None,
-                      parameters={"path": str(path), "cut_above_rim_mm": 2.0}, source=str(path))
-    if phantom.base_radius_mm > MAX_BASE_RADIUS_MM:
-        raise InputError(f"{path}: the closed base is {2 * phantom.base_radius_mm:.0f} mm wide, more than "
+    height = float(cut.vertices[:, 2].max())
+    low = cut.vertices[cut.vertices[:, 2] < 1.0]
+    base_radius = float(np.hypot(low[:, 0], low[:, 1]).max())
+    if base_radius > MAX_BASE_RADIUS_MM:
+        raise InputError(f"{path}: the closed base is {2 * base_radius:.0f} mm wide, more than "
                          f"the {2 * MAX_BASE_RADIUS_MM:.0f} mm inside the marker ring",
                          "give a narrower limb surface")
-    if phantom.height_mm > 220 and 2 * phantom.base_radius_mm > 140:
-        object.__setattr__(phantom, "limb", "TF")
-    return phantom
+    # transfemoral limbs are longer and wider than transtibial ones
+    limb: Literal["TT", "TF"] = "TF" if height > 270 or 2 * base_radius > 150 else "TT"
+    return Phantom(name=f"mesh:{path.name}", limb=limb, mesh=cut, analytic_volume_mm3=None,
+                   parameters={"path": str(path), "cut_above_rim_mm": 2.0}, source=str(path))
 
 
 def get_phantom(name: str) -> Phantom:

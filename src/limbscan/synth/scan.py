@@ -81,7 +81,8 @@ class SynthConfig:
     """Relative amplitude of the slow auto-exposure drift (0: none)."""
     crf: int = 18
     """x264 constant rate factor (video)."""
-    x264_preset: str = "fast"
+    x264_preset: str = "veryfast"
+    """x264 speed preset (phones encode in hardware at a similar quality per bit)."""
     jpeg_quality: int = 92
     """JPEG quality (stills)."""
     mask_every: int = 1
