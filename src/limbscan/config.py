@@ -108,8 +108,6 @@ class MarkersConfig:
     """Tags seen in fewer frames than this are left out of the map."""
     weight_by_precision: bool = True
     """Weight each marker observation by the precision of its fitted edges."""
-    weight_by_precision: bool = True
-    """Weight each marker observation by the precision of its fitted edges."""
 
 
 @dataclass(frozen=True)
