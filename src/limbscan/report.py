@@ -106,26 +106,29 @@ def _mesh_renders(mesh_path: Path) -> str:
     from mpl_toolkits.mplot3d.art3d import Poly3DCollection
 
     mesh = cast(trimesh.Trimesh, trimesh.load(mesh_path, force="mesh"))
-    if len(mesh.faces) > 20000:
-        idx = np.random.default_rng(0).choice(len(mesh.faces), 20000, replace=False)
-        faces = mesh.faces[idx]
-        normals = mesh.face_normals[idx]
-    else:
-        faces, normals = mesh.faces, mesh.face_normals
+    if len(mesh.faces) > 12000:
+        import open3d as o3d
+
+        o3 = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(mesh.vertices),
+                                       o3d.utility.Vector3iVector(mesh.faces))
+        o3 = o3.simplify_quadric_decimation(12000)
+        mesh = trimesh.Trimesh(np.asarray(o3.vertices), np.asarray(o3.triangles), process=False)
+    faces, normals = mesh.faces, mesh.face_normals
     tris = mesh.vertices[faces]
-    fig = plt.figure(figsize=(12, 3.6))
+    fig = plt.figure(figsize=(14, 4.5))
     lo, hi = mesh.bounds
     centre, half = (lo + hi) / 2, float(np.max(hi - lo)) / 2
     for k, (azim, name) in enumerate([(0, "front"), (90, "side"), (180, "back"), (270, "side")]):
         ax = fig.add_subplot(1, 4, k + 1, projection="3d")
-        light = np.array([np.cos(np.radians(azim)), np.sin(np.radians(azim)), 0.6])
+        light = np.array([np.cos(np.radians(azim + 30)), np.sin(np.radians(azim + 30)), 0.5])
         light /= np.linalg.norm(light)
-        shade = np.clip(normals @ light, 0.1, 1.0)
-        colors = np.column_stack([0.85 * shade, 0.7 * shade, 0.6 * shade, np.ones_like(shade)])
+        shade = 0.2 + 0.8 * np.clip(normals @ light, 0.0, 1.0)
+        colors = np.column_stack([0.80 * shade, 0.55 * shade, 0.45 * shade, np.ones_like(shade)])
         ax.add_collection3d(Poly3DCollection(tris, facecolors=colors, edgecolor="none"))
         for setter, c in zip((ax.set_xlim, ax.set_ylim, ax.set_zlim), centre, strict=True):
             setter(c - half, c + half)
         ax.view_init(elev=10, azim=azim)
+        ax.set_box_aspect((1, 1, 1), zoom=1.5)
         ax.set_axis_off()
         ax.set_title(f"{name} ({azim}°)", fontsize=9)
     return _fig_img(fig, "final mesh from four sides")
@@ -180,7 +183,7 @@ def collect_warnings(scan: ScanFolder) -> list[tuple[str, str, str]]:
             else:
                 out.append((stage, str(w), ""))
     markers = _read(scan.final_stage_dir("markers") / "report.json")
-    rms = markers.get("rms_px")
+    rms = markers.get("overall_rms_px", markers.get("rms_px"))
     if isinstance(rms, int | float) and rms > 1.0:
         out.append(("markers", f"marker reprojection RMS is {rms:.2f} px (above 1 px)",
                     "check camera.yaml (recalibrate with 'limbscan calibrate') and that the "
@@ -214,9 +217,10 @@ def write_report(scan: ScanFolder, scan_input: ScanInput | None = None, preset: 
     parts.append('<section id="input"><h2>Input</h2><table>' + "".join(
         f"<tr><th>{_esc(k)}</th><td>{_esc(v)}</td></tr>" for k, v in rows) + "</table></section>")
 
-    n_sel = frames_rep.get("selected_count", frames_rep.get("n_selected", ""))
+    n_sel = frames_rep.get("selected", "")
+    n_dec = frames_rep.get("decoded", "")
     parts.append('<section id="frames"><h2>Frame selection</h2>'
-                 f"<p>selected frames: {_esc(n_sel)}</p>"
+                 f"<p>selected frames: {_esc(n_sel)} of {_esc(n_dec)} decoded</p>"
                  + _file_img(scan.final_stage_dir("frames") / "sharpness.png", "sharpness over time")
                  + "</section>")
     parts.append('<section id="masks"><h2>Selected frames and masks</h2>'
@@ -224,7 +228,10 @@ def write_report(scan: ScanFolder, scan_input: ScanInput | None = None, preset: 
                  + (f"<p>flagged masks: {_esc(len(masks_rep.get('flagged', [])))}</p>"
                     if masks_rep else "") + "</section>")
     parts.append('<section id="markers"><h2>Marker map and camera trajectory</h2>'
-                 + (f"<p>RMS reprojection: {_esc(markers_rep.get('rms_px', ''))} px</p>"
+                 + (f"<p>{_esc(len(markers_rep.get('tags_mapped', [])))} tags mapped, "
+                    f"{_esc(markers_rep.get('frames_used', ''))} frames used, corner RMS "
+                    f"{_esc(round(float(markers_rep.get('overall_rms_px', 0.0)), 3))} px, planarity "
+                    f"RMS {_esc(round(float(markers_rep.get('planarity_rms_mm', 0.0)), 3))} mm</p>"
                     if markers_rep else "")
                  + _file_img(scan.final_stage_dir("markers") / "map.png", "marker map")
                  + "</section>")
