@@ -420,6 +420,7 @@ def grabcut_mask(image: np.ndarray, init: np.ndarray, size: int, iterations: int
         out = np.where(fg, 255, 0).astype(np.uint8)
     else:
         bgd, fgd = np.zeros((1, 65), np.float64), np.zeros((1, 65), np.float64)
+        cv2.setRNGSeed(0)  # GrabCut's k-means start draws from OpenCV's RNG: same input, same mask
         cv2.grabCut(small, lab, (0, 0, 0, 0), bgd, fgd, iterations, cv2.GC_INIT_WITH_MASK)
         out = np.where((lab == cv2.GC_FGD) | (lab == cv2.GC_PR_FGD), 255, 0).astype(np.uint8)
     if s < 1.0:
