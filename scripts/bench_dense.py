@@ -96,6 +96,7 @@ def main() -> int:
     ap.add_argument("--voxel", type=float, default=None, help="override dense.voxel_mm")
     ap.add_argument("--num-views", type=int, default=None, help="override dense.num_views")
     ap.add_argument("--max-image-size", type=int, default=None, help="override dense.max_image_size")
+    ap.add_argument("--carve-views", type=int, default=None, help="override dense.carve_views")
     ap.add_argument("--cut", type=float, default=2.0, help="compare above this height (mm)")
     ap.add_argument("--masks", default="object", choices=("object", "limb"),
                     help="ground-truth masks to use (the pipeline's masks cover limb + base)")
@@ -106,7 +107,8 @@ def main() -> int:
     cfg = load_preset(args.preset).dense
     params = builtin_params(cfg)
     over = {k: v for k, v in (("voxel_mm", args.voxel), ("num_views", args.num_views),
-                              ("max_image_size", args.max_image_size)) if v is not None}
+                              ("max_image_size", args.max_image_size),
+                              ("carve_views", args.carve_views)) if v is not None}
     if over:
         import dataclasses
 

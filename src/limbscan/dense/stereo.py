@@ -72,6 +72,10 @@ class StereoParams:
     ncc_refine: bool = True
     ncc_window: int = 7
     disparity_margin: int = 8
+    edge_px: int = 3
+    """Depths within this many pixels of a depth jump (e.g. limb over base) are dropped:
+    block matching smears the nearer surface across the jump ("foreground fattening")."""
+    jump_mm: float = 8.0
 
 
 def _sgbm(params: StereoParams, min_disp: int, num_disp: int) -> cv2.StereoSGBM:
@@ -123,6 +127,19 @@ def refine_ncc(left: NDArray[np.float32], right: NDArray[np.float32], disp: NDAr
     return out
 
 
+def drop_depth_edges(depth: NDArray[np.float32], radius: int, jump_mm: float) -> None:
+    """Zero (in place) near-side depths within ``radius`` pixels of a farther surface.
+
+    Only the near side is dropped: the smeared pixels carry the near depth, while the
+    far side (e.g. the base beside the limb) stays to carve the free space above it.
+    """
+    k = np.ones((2 * radius + 1, 2 * radius + 1), np.uint8)
+    valid = depth > 0
+    hi = cv2.dilate(depth, k)
+    jump = valid & ((hi - depth) > jump_mm)
+    depth[jump] = 0.0
+
+
 def compute_depth(ref: View, src: View, depth_range: tuple[float, float],
                   params: StereoParams | None = None) -> DepthMap | None:
     """Depth map of ``ref`` from the pair (ref, src), in ref's rectified camera.
@@ -168,6 +185,8 @@ def compute_depth(ref: View, src: View, depth_range: tuple[float, float],
     with np.errstate(divide="ignore", invalid="ignore"):
         depth[valid] = (fb / disp[valid]).astype(np.float32)
     depth[(depth < zmin * 0.9) | (depth > zmax * 1.1)] = 0.0
+    if params.edge_px > 0:
+        drop_depth_edges(depth, params.edge_px, params.jump_mm)
     K_r = np.asarray(P1[:3, :3], dtype=np.float64)
     R_r = np.asarray(R1, dtype=np.float64) @ ref.R
     t_r = np.asarray(R1, dtype=np.float64) @ ref.t
