@@ -387,6 +387,8 @@ def load_mesh_phantom(path: Path) -> Phantom:
 def get_phantom(name: str) -> Phantom:
     """A phantom by name: one of :data:`PARAMETRIC` or ``mesh:PATH``."""
     if name.startswith("mesh:"):
+        if not name[5:].strip():
+            raise InputError("'mesh:' needs a path", "give mesh:PATH with an STL/PLY/OBJ surface in mm")
         return load_mesh_phantom(Path(name[5:]).expanduser())
     if name not in SHAPES:
         raise InputError(f"unknown phantom '{name}'",

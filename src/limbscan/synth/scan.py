@@ -211,8 +211,10 @@ def synthesize(phantom_name: str, out: Path, preset: str = "ci", seed: int = 0,
     out = Path(out)
     phantom = get_phantom(phantom_name)
     out.parent.mkdir(parents=True, exist_ok=True)
+    if out.exists() and not out.is_dir():
+        raise InputError(f"output path {out} is a file", "give a folder path for --out")
     with _lock(out):
-        if out.exists() and (not out.is_dir() or any(out.iterdir())) and not overwrite:
+        if out.exists() and any(out.iterdir()) and not overwrite:
             raise InputError(f"output folder {out} exists and is not empty",
                              "give a new folder, or pass --overwrite")
         return _render(phantom, phantom_name, preset, cfg, out, seed, t0)
