@@ -34,7 +34,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from limbscan.cli import main as cli_main
-from limbscan.config import PipelineConfig
+from limbscan.config import MarkersConfig, PipelineConfig
 from limbscan.fileio import read_json, write_json, write_text
 from limbscan.inputs import ScanInput, inspect_folder
 from limbscan.runner import Stage, run_pipeline
@@ -60,7 +60,7 @@ def kabsch(src: np.ndarray, dst: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return R, cd - R @ cs
 
 
-def bench_one(folder: Path, every: int) -> dict[str, Any]:
+def bench_one(folder: Path, every: int, correct_dilation: bool = False) -> dict[str, Any]:
     truth_m = read_json(folder / "ground_truth" / "markers.json")
     truth_c = read_json(folder / "ground_truth" / "cameras.json")
     gt_frames = {f["index"]: f for f in truth_c["frames"]}
@@ -81,7 +81,8 @@ def bench_one(folder: Path, every: int) -> dict[str, Any]:
         stages = (Stage("frames", frames_stage, ("frames",)),
                   Stage("markers", "limbscan.stages.markers:map_markers", ("markers",)))
         t0 = time.perf_counter()
-        outcomes = run_pipeline(scan, PipelineConfig(), scan_input, stages=stages)
+        config = PipelineConfig(markers=MarkersConfig(correct_dilation=correct_dilation))
+        outcomes = run_pipeline(scan, config, scan_input, stages=stages)
         seconds = next(o.seconds for o in outcomes if o.name == "markers")
         elapsed = time.perf_counter() - t0
         mp = read_json(scan.marker_map)
@@ -135,6 +136,7 @@ def main() -> int:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--every", type=int, default=5, help="use every N-th ground-truth frame")
     ap.add_argument("--cache", type=Path, default=Path("/tmp/limbscan-cache"))
+    ap.add_argument("--correct-dilation", action="store_true", help="markers.correct_dilation: true")
     ap.add_argument("--out", type=Path, default=Path("/tmp/limbscan-bench/markers"))
     args = ap.parse_args()
     results: dict[str, Any] = {}
@@ -146,11 +148,12 @@ def main() -> int:
             if code != 0:
                 print(f"synth {ph} failed ({code})", file=sys.stderr)
                 continue
-        results[ph] = bench_one(folder, args.every)
+        results[ph] = bench_one(folder, args.every, args.correct_dilation)
         print(ph, json.dumps(results[ph], indent=1))
     targets = {"corner_rms_rigid_mm": 0.05, "camera_centre_median_mm": 0.5, "scale_error_percent": 0.05,
                "rotation_median_deg": 0.1}
     write_json(args.out / "bench_markers.json", {"preset": args.preset, "seed": args.seed,
+                                                 "correct_dilation": args.correct_dilation,
                                                  "every": args.every, "targets": targets, "results": results})
     keys = ["frames_used", "tags_mapped", "corner_rms_rigid_mm", "corner_rms_direct_mm",
             "scale_error_percent", "centre_distance_error_percent", "camera_centre_median_mm",

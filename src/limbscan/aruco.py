@@ -73,6 +73,8 @@ class DetectionResult:
     rejected: list[dict[str, Any]] = field(default_factory=list)
     sigma: dict[int, float] = field(default_factory=dict)
     """Standard error (px) of each tag's corners, from its edge fits."""
+    dilation_px: float | None = None
+    """Outward shift of the black outlines removed from the corners (None: not estimated)."""
 
 
 class MarkerDetector:
@@ -85,7 +87,8 @@ class MarkerDetector:
     """
 
     def __init__(self, dictionary: str, expected_ids: Iterable[int] | None = None,
-                 min_side_px: float = 8.0, min_side_ratio: float = 0.2, min_cell_px: float = 2.0) -> None:
+                 min_side_px: float = 8.0, min_side_ratio: float = 0.2, min_cell_px: float = 2.0,
+                 correct_dilation: bool = False) -> None:
         self.dictionary_name = dictionary
         self.dictionary = get_dictionary(dictionary)
         n = dictionary_size(self.dictionary)
@@ -98,12 +101,21 @@ class MarkerDetector:
         self.min_side_px = min_side_px
         self.min_side_ratio = min_side_ratio
         self.min_cell_px = min_cell_px
+        self.correct_dilation = correct_dilation
+        self._cell_cache: dict[int, np.ndarray] = {}
         params = cv2.aruco.DetectorParameters()
         params.cornerRefinementMethod = cv2.aruco.CORNER_REFINE_SUBPIX
         params.cornerRefinementWinSize = 4
         params.cornerRefinementMaxIterations = 60
         params.cornerRefinementMinAccuracy = 0.005
         self.detector = cv2.aruco.ArucoDetector(self.dictionary, params)
+
+    def _cells(self, tag_id: int) -> np.ndarray:
+        if tag_id not in self._cell_cache:
+            n = self.dictionary.markerSize + 2
+            img = cv2.aruco.generateImageMarker(self.dictionary, tag_id, n, borderBits=1)
+            self._cell_cache[tag_id] = np.asarray(img < 128)
+        return self._cell_cache[tag_id]
 
     def detect(self, image: np.ndarray, K: np.ndarray | None = None,
                dist: np.ndarray | None = None) -> DetectionResult:
@@ -113,6 +125,7 @@ class MarkerDetector:
         if ids is None:
             return out
         found: dict[int, list[np.ndarray]] = {}
+        deltas: list[float] = []
         for c, i in zip(corners, ids.ravel(), strict=True):
             found.setdefault(int(i), []).append(np.asarray(c, np.float64).reshape(4, 2))
         for tag_id, quads in sorted(found.items()):
@@ -128,13 +141,23 @@ class MarkerDetector:
                 out.rejected.append({"id": tag_id, "reason": reason})
                 continue
             undistort = (K, dist) if K is not None and dist is not None and np.any(dist != 0) else None
-            refined = refine_corners(gray, quads[0], self.dictionary.markerSize + 2, undistort=undistort)
+            refined = refine_corners(gray, quads[0], self.dictionary.markerSize + 2, undistort=undistort,
+                                     black=self._cells(tag_id) if self.correct_dilation else None)
             if refined is None:
                 out.rejected.append({"id": tag_id, "reason": "edges not straight (occluded or damaged)"})
                 continue
-            q, sigma = refined
+            q, sigma, delta = refined
             out.sigma[tag_id] = sigma
             out.tags[tag_id] = q
+            if delta is not None:
+                deltas.append(delta)
+        if len(deltas) >= 2 and out.tags:
+            # one shift per image: the tone curve and blur are the image's, the toner the print's
+            out.dilation_px = float(np.median(deltas))
+            tag_ids = sorted(out.tags)
+            stacked = np.stack([out.tags[i] for i in tag_ids])
+            moved = stacked - out.dilation_px * _edge_offsets(stacked)
+            out.tags = {i: moved[k] for k, i in enumerate(tag_ids)}
         return out
 
 
@@ -148,7 +171,8 @@ def undistort_points(pts: np.ndarray, K: np.ndarray, dist: np.ndarray) -> np.nda
 
 def refine_corners(gray: np.ndarray, quad: np.ndarray, cells: int, iterations: int = 3,
                    max_line_rms_px: float = 0.35,
-                   undistort: tuple[np.ndarray, np.ndarray] | None = None) -> tuple[np.ndarray, float] | None:
+                   undistort: tuple[np.ndarray, np.ndarray] | None = None,
+                   black: np.ndarray | None = None) -> tuple[np.ndarray, float, float | None] | None:
     """Corners as intersections of straight lines fitted to the four outer edges.
 
     OpenCV's corner refinements pull the corners of a blurred black square inward by
@@ -157,9 +181,10 @@ def refine_corners(gray: np.ndarray, quad: np.ndarray, cells: int, iterations: i
     normal the edge sits at the centroid of the (dark-to-light) intensity gradient;
     a total-least-squares line through those edge points per side and the
     intersections of neighbouring lines give the corners. ``cells`` is the number of
-    modules across the marker (bits + 2 border cells). Returns the corners and their
+    modules across the marker (bits + 2 border cells). Returns the corners, their
     standard error (px) propagated from the scatter of the edge points about their
-    lines (large for small, oblique, blurred markers), or None when an edge is
+    lines (large for small, oblique, blurred markers) and, with the marker's cell grid
+    ``black``, its :func:`border_dilation` (else None); or None when an edge is
     not straight (RMS distance of its edge points to their line above
     ``max_line_rms_px`` or 1.5 % of the side: an occluded or damaged marker) or cannot
     be measured. With ``undistort = (K, dist)`` the edge points are undistorted before
@@ -173,6 +198,7 @@ def refine_corners(gray: np.ndarray, quad: np.ndarray, cells: int, iterations: i
     centre = quad.mean(axis=0)
     lines = []
     fits: list[tuple[np.ndarray, np.ndarray, float, int, float]] = []
+    distorted_lines: list[np.ndarray] = []
     for k in range(4):
         a, b = quad[k], quad[(k + 1) % 4]
         d = (b - a) / np.linalg.norm(b - a)
@@ -201,6 +227,7 @@ def refine_corners(gray: np.ndarray, quad: np.ndarray, cells: int, iterations: i
         if good.sum() < max(4, 0.6 * len(pts)):
             return None
         edge = pts[good] + shift[good, None] * n
+        distorted_lines.append(_fit_line(edge))
         if undistort is not None:
             edge = undistort_points(edge, *undistort)
         mean = edge.mean(axis=0)
@@ -229,7 +256,100 @@ def refine_corners(gray: np.ndarray, quad: np.ndarray, cells: int, iterations: i
     ref = quad if undistort is None else undistort_points(quad, *undistort)
     if np.max(np.linalg.norm(out - ref, axis=1)) > max(3.0, 0.2 * side):
         return None
-    return out, float(np.sqrt(var.mean()))
+    delta = None
+    if black is not None:
+        out_d = np.array([_intersect(distorted_lines[k - 1], distorted_lines[k]) for k in range(4)])
+        delta = border_dilation(img, out_d, black, iterations)
+    return out, float(np.sqrt(var.mean())), delta
+
+
+def _fit_line(pts: np.ndarray) -> np.ndarray:
+    mean = pts.mean(axis=0)
+    _, _, vt = np.linalg.svd(pts - mean)
+    return np.array([vt[1][0], vt[1][1], -vt[1] @ mean])
+
+
+def _intersect(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    p = np.cross(a, b)
+    return np.asarray(p[:2] / (p[2] if abs(p[2]) > 1e-12 else 1e-12))
+
+
+def _edge_offsets(uv: np.ndarray) -> np.ndarray:
+    """Corner displacements (n, 4, 2) when every side of the quads ``uv`` (n, 4, 2) moves
+    outward by one pixel: corner k solves n_{k-1} . d = 1 and n_k . d = 1."""
+    e = np.roll(uv, -1, axis=1) - uv  # side k runs from corner k to k + 1
+    n = np.stack([e[..., 1], -e[..., 0]], axis=-1)
+    n /= np.maximum(np.linalg.norm(n, axis=-1, keepdims=True), 1e-12)
+    mid = 0.5 * (uv + np.roll(uv, -1, axis=1))
+    n *= np.sign(np.sum((mid - uv.mean(axis=1, keepdims=True)) * n, axis=-1, keepdims=True))
+    a, b = np.roll(n, 1, axis=1), n  # the sides meeting at corner k
+    det = a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]
+    det = np.where(np.abs(det) < 1e-6, 1e-6, det)
+    return np.stack([(b[..., 1] - a[..., 1]) / det, (a[..., 0] - b[..., 0]) / det], axis=-1)
+
+
+def border_dilation(img: np.ndarray, quad: np.ndarray, black: np.ndarray, iterations: int = 3,
+                    min_samples: int = 6, min_cell_px: float = 4.0) -> float | None:
+    """How far (px) the black of a marker reaches beyond its true outline.
+
+    Blur followed by a non-linear tone curve (every camera), or toner spread on the
+    print, moves every dark-to-light edge the same way: the black square looks larger
+    and the scale follows. The black border's inner edge, where a white bit touches
+    it, has the opposite polarity and moves the other way; comparing the measured
+    border width with the width the outline predicts (through the homography of the
+    outer corners ``quad``) gives the shift. ``black`` is the marker's cell grid,
+    border included. Sides whose border is under ``min_cell_px`` wide are skipped (a
+    thin white bit is blurred by its neighbours). None when fewer than ``min_samples``
+    inner edge points exist.
+    """
+    c = black.shape[0]
+    H = cv2.getPerspectiveTransform(np.array([[0, 0], [c, 0], [c, c], [0, c]], np.float32),
+                                    quad.astype(np.float32)).astype(np.float64)
+    centre = quad.mean(axis=0)
+    deltas: list[np.ndarray] = []
+    for k in range(4):
+        cells = []
+        for j in range(1, c - 1):
+            if k == 0 and not black[1, j]:
+                cells += [(j + f, 1.0) for f in (0.3, 0.5, 0.7)]
+            elif k == 1 and not black[j, c - 2]:
+                cells += [(c - 1.0, j + f) for f in (0.3, 0.5, 0.7)]
+            elif k == 2 and not black[c - 2, j]:
+                cells += [(j + f, c - 1.0) for f in (0.3, 0.5, 0.7)]
+            elif k == 3 and not black[j, 1]:
+                cells += [(1.0, j + f) for f in (0.3, 0.5, 0.7)]
+        if not cells:
+            continue
+        a, b = quad[k], quad[(k + 1) % 4]
+        d = (b - a) / np.linalg.norm(b - a)
+        n = np.array([d[1], -d[0]])
+        if n @ (0.5 * (a + b) - centre) < 0:
+            n = -n
+        pred = cv2.perspectiveTransform(np.array(cells, np.float64).reshape(-1, 1, 2), H).reshape(-1, 2)
+        width = (a - pred) @ n  # predicted border width at each point (px, positive)
+        if np.median(width) < min_cell_px:
+            continue  # a white bit this thin is blurred by its neighbours: no reliable edge
+        half = float(np.clip(0.45 * np.median(width), 0.5, 4.0))
+        offs = np.arange(-half, half + 1e-9, 0.125 if half < 1.0 else 0.25)
+        mid = 0.5 * (offs[1:] + offs[:-1])
+        shift = np.zeros(len(pred))
+        for _ in range(iterations):
+            samples = (pred + shift[:, None] * n)[:, None, :] + offs[None, :, None] * n
+            prof = cv2.remap(img, samples[..., 0].astype(np.float32), samples[..., 1].astype(np.float32),
+                             cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+            grad = np.clip(-np.diff(prof, axis=1), 0.0, None)  # light bit -> dark border outward
+            weight = grad.sum(axis=1)
+            step = np.where(weight > 1e-3, (grad * mid).sum(axis=1) / np.maximum(weight, 1e-9), 0.0)
+            shift += np.clip(step, -1.0, 1.0)
+        ok = np.abs(shift) < 0.5 * np.median(width)
+        # measured width = predicted - shift (shift > 0 moves the inner edge outward)
+        deltas.append((-shift[ok]) / (2.0 * (1.0 - 1.0 / c)))
+    if not deltas:
+        return None
+    all_d = np.concatenate(deltas)
+    if len(all_d) < min_samples:
+        return None
+    return float(np.median(all_d))
 
 
 def quad_problem(quad: np.ndarray, min_side_px: float, min_side_ratio: float,

@@ -108,6 +108,9 @@ class MarkersConfig:
     """Tags seen in fewer frames than this are left out of the map."""
     weight_by_precision: bool = True
     """Weight each marker observation by the precision of its fitted edges."""
+    correct_dilation: bool = False
+    """Remove the apparent growth of the black outlines (tone curve after blur, toner
+    spread) measured against the inner edges of the marker border (experimental)."""
 
 
 @dataclass(frozen=True)

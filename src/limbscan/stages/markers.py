@@ -69,7 +69,8 @@ def map_markers(scan: ScanFolder, config: PipelineConfig, scan_input: ScanInput)
                          "run the frames stage first (--from frames)")
     camera, camera_path = load_frames_camera(scan, scan_input)
     K, dist = camera.K, camera.dist
-    detector = aruco.MarkerDetector(spec.dictionary, cfg.marker_ids or None, cfg.min_marker_px)
+    detector = aruco.MarkerDetector(spec.dictionary, cfg.marker_ids or None, cfg.min_marker_px,
+                                    correct_dilation=cfg.correct_dilation)
 
     observations: dict[str, aruco.FrameObservations] = {}
     sigmas: dict[str, dict[int, float]] = {}
