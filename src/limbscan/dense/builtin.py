@@ -48,6 +48,7 @@ class BuiltinParams:
     carve_views: int = 60
     voxel_mm: float = 1.0
     trunc_voxels: float = 4.0
+    free_space_weight: float = 0.3
     band_in_mm: float = 12.0
     silhouette_margin_px: float = 1.0
     z_min_mm: float = -2.0
@@ -195,7 +196,7 @@ def reconstruct(views: list[View], params: BuiltinParams | None = None) -> Dense
     t4 = time.perf_counter()
     trunc = p.trunc_voxels * p.voxel_mm
     act = np.ascontiguousarray(band.points[:, band.active])
-    tsdf, weight = integrate(act, depths, trunc)
+    tsdf, weight = integrate(act, depths, trunc, p.free_space_weight)
     hull_d = sil.distance(act, cutoff=trunc)
     box_d = box.distance(act)
     fused = np.where(weight > 0, tsdf, np.minimum(hull_d, trunc)).astype(np.float32)

@@ -169,20 +169,24 @@ def make_band(sil: Silhouettes, box: Box, voxel: float, band_in_mm: float) -> Ba
     return Band(voxel, blocks, np.ascontiguousarray((idx.astype(np.float32) * np.float32(voxel)).T), active)
 
 
-def integrate(points: F32, depths: list[DepthMap], trunc_mm: float
+def integrate(points: F32, depths: list[DepthMap], trunc_mm: float, free_weight: float = 1.0
               ) -> tuple[NDArray[np.float32], NDArray[np.float32]]:
     """Mean truncated signed distance (mm) of voxels (3 x N) over the depth maps, and weights."""
     n = points.shape[1]
     acc = np.zeros(n, np.float32)
     wsum = np.zeros(n, np.float32)
     tr = np.float32(trunc_mm)
+    fw = np.float32(free_weight)
     for dm in progress(depths, "fusing depth maps"):
         u, v, z = dm.project(points)
         d, _inside = sample_depth(dm, u, v)
         sdf = d - z
         ok = (d > 0) & (sdf > -tr)
-        acc += np.where(ok, np.minimum(sdf, tr), np.float32(0.0))
-        wsum += ok
+        # Free space far in front of a depth weighs less than a nearby surface: a voxel just
+        # inside the limb whose projection falls on the base beside it must not be carved.
+        wgt = np.where(ok, np.where(sdf > tr, fw, np.float32(1.0)), np.float32(0.0))
+        acc += wgt * np.minimum(sdf, tr)
+        wsum += wgt
     mean = np.zeros(n, np.float32)
     np.divide(acc, wsum, out=mean, where=wsum > 0)
     return mean, wsum
