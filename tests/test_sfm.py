@@ -122,6 +122,33 @@ def test_sfm_end_to_end_metric_accuracy(rendered: Path, tmp_path: Path) -> None:
     assert all((scan.sfm_images_dir / n).is_file() and (scan.sfm_masks_dir / n).is_file()
                for n in names)
 
+    # the marker-pose check keeps matches consistent with the poses, drops a wrong frame's
+    db_copy = tmp_path / "check.db"
+    shutil.copy(scan.sfm_database, db_copy)
+    poses = cs.load_marker_poses(scan.marker_cameras)
+    stats = cs.filter_matches_by_poses(db_copy, poses, 4.0)
+    assert stats["pairs_checked"] >= 40
+    assert stats["pairs_removed"] <= 0.1 * stats["pairs_checked"]
+    assert stats["matches_removed"] < 0.05 * stats["matches_checked"]
+    bad = "frame_000070.png"
+
+    def inliers_of_bad() -> int:
+        db = pycolmap.Database.open(db_copy)
+        try:
+            bad_id = next(img.image_id for img in db.read_all_images() if img.name == bad)
+            pair_ids, geoms = db.read_two_view_geometries()
+            return sum(len(g.inlier_matches) for p, g in zip(pair_ids, geoms, strict=True)
+                       if bad_id in pycolmap.pair_id_to_image_pair(p))
+        finally:
+            db.close()
+
+    before = inliers_of_bad()
+    turn = cv2.Rodrigues(np.radians([8.0, 8.0, 0.0]))[0]
+    poses[bad] = cs.MarkerPose(turn @ poses[bad].R, poses[bad].t)
+    stats = cs.filter_matches_by_poses(db_copy, poses, 4.0)
+    assert stats["pairs_removed"] >= 1
+    assert inliers_of_bad() < 0.5 * before  # most of the wrong frame's matches are gone
+
     errors = cs.ground_truth_errors(rec, cs.load_truth_centres(rendered / "truth.json"),
                                     rendered / "limb.ply")
     assert errors["frames_compared"] == 20

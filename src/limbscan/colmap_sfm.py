@@ -289,6 +289,70 @@ def match_features(
     raise ValueError(f"unknown matcher {matcher!r}")
 
 
+def _skew(v: np.ndarray) -> np.ndarray:
+    return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
+
+
+def filter_matches_by_poses(database: Path, poses: dict[str, MarkerPose], max_error_px: float,
+                            min_inliers: int = 15) -> dict[str, int]:
+    """Drop verified matches that contradict the marker-map poses.
+
+    For a pair of frames that both have a marker pose, the relative pose fixes the
+    epipolar geometry; inlier matches whose Sampson distance to it exceeds
+    ``max_error_px`` are removed, and a pair left with fewer than ``min_inliers`` is
+    deleted. COLMAP's own verification cannot tell a marker from an identical-looking
+    one elsewhere on the ring (both are consistent with some two-view geometry of the
+    plane); the marker poses can. Returns counts of pairs/matches checked and removed."""
+    stats = {"pairs_checked": 0, "pairs_removed": 0, "matches_checked": 0, "matches_removed": 0}
+    db = pycolmap.Database.open(database)
+    try:
+        cameras = {c.camera_id: c for c in db.read_all_cameras()}
+        images = {img.image_id: img for img in db.read_all_images()}
+        pair_ids, geometries = db.read_two_view_geometries()
+        keypoints: dict[int, np.ndarray] = {}
+        updates: list[tuple[int, int, Any | None]] = []
+        for pair_id, geom in zip(pair_ids, geometries, strict=True):
+            i1, i2 = (int(v) for v in pycolmap.pair_id_to_image_pair(pair_id))
+            p1, p2 = poses.get(images[i1].name), poses.get(images[i2].name)
+            matches = np.asarray(geom.inlier_matches)
+            if p1 is None or p2 is None or len(matches) == 0:
+                continue
+            for i in (i1, i2):
+                if i not in keypoints:
+                    keypoints[i] = np.asarray(db.read_keypoints(i))[:, :2]
+            K1 = cameras[images[i1].camera_id].calibration_matrix()
+            K2 = cameras[images[i2].camera_id].calibration_matrix()
+            R = p2.R @ p1.R.T
+            t = p2.t - R @ p1.t
+            F = np.linalg.inv(K2).T @ _skew(t) @ R @ np.linalg.inv(K1)
+            x1 = np.column_stack([keypoints[i1][matches[:, 0]], np.ones(len(matches))])
+            x2 = np.column_stack([keypoints[i2][matches[:, 1]], np.ones(len(matches))])
+            Fx1 = x1 @ F.T
+            Ftx2 = x2 @ F
+            num = np.einsum("ij,ij->i", x2, Fx1) ** 2
+            den = Fx1[:, 0] ** 2 + Fx1[:, 1] ** 2 + Ftx2[:, 0] ** 2 + Ftx2[:, 1] ** 2
+            keep = num / np.maximum(den, 1e-12) <= max_error_px ** 2
+            stats["pairs_checked"] += 1
+            stats["matches_checked"] += len(matches)
+            stats["matches_removed"] += int((~keep).sum())
+            if keep.all():
+                continue
+            if keep.sum() < min_inliers:
+                updates.append((i1, i2, None))
+                stats["pairs_removed"] += 1
+            else:
+                geom.inlier_matches = matches[keep]
+                updates.append((i1, i2, geom))
+        for i1, i2, g in updates:
+            if g is None:
+                db.delete_two_view_geometry(i1, i2)
+            else:
+                db.update_two_view_geometry(i1, i2, g)
+    finally:
+        db.close()
+    return stats
+
+
 # --------------------------------------------------------------------------- mapping
 
 

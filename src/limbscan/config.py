@@ -135,6 +135,10 @@ class SfmConfig:
     max_camera_residual_mm: float = 10.0
     """After alignment, a frame this far from its marker-map pose is a misregistration
     and is dropped."""
+    pose_check_px: float = 0.0
+    """Verified matches farther than this (px, Sampson) from the epipolar geometry of the
+    two frames' marker-map poses are dropped (0: keep all; e.g. 8 against marker
+    look-alike matches, but on the ci synth scans it cost registered frames)."""
     max_pair_angle_deg: float = 60.0
     """poses matcher: only pair cameras whose viewing directions differ by less than this."""
     init_pair: tuple[str, ...] = ()

@@ -119,6 +119,13 @@ def reconstruct_sparse(scan: ScanFolder, config: PipelineConfig, scan_input: Sca
         t = time.perf_counter()
         n_pairs = cs.match_features(database, cfg.matcher, names, poses, cfg.pose_neighbours,
                                     threads, scan.sfm_pairs, cfg.max_pair_angle_deg)
+        pose_check: dict[str, int] = {}
+        if cfg.pose_check_px > 0:
+            pose_check = cs.filter_matches_by_poses(database, poses, cfg.pose_check_px)
+            log.info("sfm: %d of %d verified pairs contradict the marker-map poses and were "
+                     "dropped (%d of %d matches)", pose_check["pairs_removed"],
+                     pose_check["pairs_checked"], pose_check["matches_removed"],
+                     pose_check["matches_checked"])
         timings["match_s"] = time.perf_counter() - t
         ids = cs.database_images(database)
 
@@ -145,6 +152,7 @@ def reconstruct_sparse(scan: ScanFolder, config: PipelineConfig, scan_input: Sca
         "matcher": cfg.matcher,
         "pairs": n_pairs,
         "verified_pairs": _num_verified_pairs(database),
+        "pose_check": pose_check,
         **cs.model_stats(rec),
         "alignment": alignment.summary(),
         "camera": {"model": "PINHOLE", "width": pinhole.width, "height": pinhole.height,
