@@ -57,6 +57,7 @@ class BuiltinParams:
     object_radius_mm: float = 200.0
     search_height_mm: float = 600.0
     min_agree: int = 2
+    silhouette_support: int = 0
     consistency_abs_mm: float = 1.0
     consistency_rel: float = 0.004
     consistency_neighbours: int = 6
@@ -167,7 +168,8 @@ def reconstruct(views: list[View], params: BuiltinParams | None = None) -> Dense
 
     # ---- limb silhouettes (the object masks also cover the base) and the fusion band
     t3 = time.perf_counter()
-    cloud = [d.points()[0] for d in depths]
+    # Only well-confirmed depths shape the silhouettes (smeared depths must not protect themselves).
+    cloud = [d.points(p.silhouette_support)[0] for d in depths]
     all_pts = np.concatenate(cloud, axis=1) if cloud else np.zeros((3, 0), np.float32)
     limb_pts = main_cluster(np.ascontiguousarray(all_pts[:, all_pts[2] > p.limb_above_mm]))
     if limb_pts.shape[1] < 100:

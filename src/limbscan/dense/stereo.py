@@ -30,6 +30,8 @@ class DepthMap:
     t: FloatArray
     image: NDArray[np.uint8] | None = None
     """The rectified reference image (grey), for colours and previews."""
+    support: NDArray[np.uint8] | None = None
+    """Per pixel, how many neighbouring depth maps confirm the depth (after filtering)."""
 
     @property
     def size(self) -> tuple[int, int]:
@@ -43,9 +45,12 @@ class DepthMap:
     def center(self) -> FloatArray:
         return -self.R.T @ self.t
 
-    def points(self) -> tuple[F32, NDArray[np.intp]]:
+    def points(self, min_support: int = 0) -> tuple[F32, NDArray[np.intp]]:
         """World points of the valid pixels (3 x N float32) and their flat pixel indices."""
-        idx = np.flatnonzero(self.valid)
+        sel = self.valid
+        if min_support > 0 and self.support is not None:
+            sel = sel & (self.support >= min_support)
+        idx = np.flatnonzero(sel)
         w = self.depth.shape[1]
         v, u = np.divmod(idx, w)
         z = self.depth.reshape(-1)[idx].astype(np.float32)
@@ -71,6 +76,8 @@ class StereoParams:
     mask_erode_px: int = 2
     ncc_refine: bool = True
     ncc_window: int = 7
+    min_ncc: float = 0.5
+    """Depths whose windowed NCC between the rectified images is lower are dropped."""
     disparity_margin: int = 8
     edge_px: int = 3
     """Depths within this many pixels of a depth jump (e.g. limb over base) are dropped:
@@ -93,7 +100,7 @@ def _box_mean(img: NDArray[np.float32], win: int) -> NDArray[np.float32]:
 
 
 def refine_ncc(left: NDArray[np.float32], right: NDArray[np.float32], disp: NDArray[np.float32],
-               valid: NDArray[np.bool_], win: int) -> NDArray[np.float32]:
+               valid: NDArray[np.bool_], win: int, min_ncc: float = 0.5) -> NDArray[np.float32]:
     """Sub-pixel disparity refinement: parabola through windowed NCC at d-1, d, d+1.
 
     The right image is warped by the current disparity (plus each offset) with
@@ -122,7 +129,7 @@ def refine_ncc(left: NDArray[np.float32], right: NDArray[np.float32], disp: NDAr
     delta = np.clip(delta, -1.0, 1.0)
     out = np.where(ok, d + delta, d).astype(np.float32)
     # Weak correlation: drop the pixel.
-    out[valid & (s_0 < 0.5)] = 0.0
+    out[valid & (s_0 < min_ncc)] = 0.0
     out[~valid] = 0.0
     return out
 
@@ -177,7 +184,7 @@ def compute_depth(ref: View, src: View, depth_range: tuple[float, float],
     valid = mask & (raw >= min_disp)
     if params.ncc_refine:
         disp = refine_ncc(left.astype(np.float32), right.astype(np.float32), raw, valid,
-                          params.ncc_window)
+                          params.ncc_window, params.min_ncc)
     else:
         disp = np.where(valid, raw, 0.0).astype(np.float32)
     valid = valid & (disp != 0)
