@@ -6,8 +6,7 @@ frames:
 sfm:
   max_image_size: 960
   max_num_features: 4096
-  matcher: poses
-  pose_neighbours: 12
+  matcher: exhaustive      # ~40 frames: exhaustive registers every frame here, poses does not
 dense:
   max_image_size: 960
   num_views: 24
