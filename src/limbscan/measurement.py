@@ -366,12 +366,19 @@ def _section(mesh: trimesh.Trimesh, height: float) -> _Section:
                              "repair the mesh (e.g. MeshLab 'repair non manifold edges')")
         nxt[s] = e
     has_prev = set(nxt.values())
-    loops: list[np.ndarray] = []
-    keys: list[np.ndarray] = []
-    open_chains = 0
-    seen: set[int] = set()
     # open chains first (their start has no predecessor), then closed loops
     starts = [s for s in nxt if s not in has_prev] + list(nxt)
+    keys, open_chains = _walk_chains(nxt, starts)
+    loops = [points[[pos[int(c)] for c in k]] for k in keys]
+    return _Section(loops, keys, open_chains)
+
+
+def _walk_chains(nxt: dict[int, int], starts: list[int]) -> tuple[list[np.ndarray], int]:
+    """Follow ``nxt`` links from each start: the closed loops (as id arrays) and the
+    number of chains that do not close."""
+    loops: list[np.ndarray] = []
+    open_chains = 0
+    seen: set[int] = set()
     for s0 in starts:
         if s0 in seen:
             continue
@@ -389,12 +396,10 @@ def _section(mesh: trimesh.Trimesh, height: float) -> _Section:
             seen.add(cur)
             chain.append(cur)
         if closed:
-            k = np.array(chain, dtype=np.int64)
-            keys.append(k)
-            loops.append(points[[pos[c] for c in chain]])
+            loops.append(np.array(chain, dtype=np.int64))
         else:
             open_chains += 1
-    return _Section(loops, keys, open_chains)
+    return loops, open_chains
 
 
 def _signed_area(loop: np.ndarray) -> float:
@@ -716,29 +721,8 @@ def boundary_loops(mesh: trimesh.Trimesh) -> tuple[list[np.ndarray], int]:
         if a in nxt:
             bad += 1
         nxt[a] = b
-    loops: list[np.ndarray] = []
-    seen: set[int] = set()
-    for s0 in list(nxt):
-        if s0 in seen:
-            continue
-        chain = [s0]
-        seen.add(s0)
-        cur = s0
-        closed = False
-        while cur in nxt:
-            cur = nxt[cur]
-            if cur == s0:
-                closed = True
-                break
-            if cur in seen:
-                break
-            seen.add(cur)
-            chain.append(cur)
-        if closed:
-            loops.append(np.array(chain, dtype=np.int64))
-        else:
-            bad += 1
-    return loops, bad
+    loops, open_chains = _walk_chains(nxt, list(nxt))
+    return loops, bad + open_chains
 
 
 def cap_planar_holes(mesh: trimesh.Trimesh, height_mm: float, tol_mm: float
