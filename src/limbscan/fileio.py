@@ -68,6 +68,15 @@ def read_json(path: Path) -> Any:
         return json.load(f)
 
 
+def read_json_dict(path: Path) -> dict[str, Any] | None:
+    """A JSON object from ``path``, or None when it is missing, unreadable or not an object."""
+    try:
+        data = read_json(path)
+    except (OSError, ValueError):
+        return None
+    return data if isinstance(data, dict) else None
+
+
 def write_image(path: Path, image: np.ndarray) -> None:
     """Write an image with OpenCV atomically (format from the suffix)."""
     import cv2

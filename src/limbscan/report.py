@@ -19,7 +19,7 @@ from typing import Any, cast
 
 import numpy as np
 
-from limbscan.fileio import read_json, write_text
+from limbscan.fileio import read_json_dict, write_text
 from limbscan.inputs import ScanInput
 from limbscan.scanfolder import STAGE_FOLDERS, ScanFolder
 
@@ -54,13 +54,7 @@ def _fig_img(fig: Any, alt: str) -> str:
 
 
 def _read(path: Path) -> dict[str, Any]:
-    if not path.is_file():
-        return {}
-    try:
-        data = read_json(path)
-    except (OSError, ValueError):
-        return {}
-    return data if isinstance(data, dict) else {}
+    return read_json_dict(path) or {}
 
 
 def _frames_strip(scan: ScanFolder, n: int = 6) -> str:

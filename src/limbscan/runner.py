@@ -27,7 +27,7 @@ from typing import Any
 from limbscan import __version__
 from limbscan.config import PipelineConfig, to_dict
 from limbscan.errors import InputError, LimbscanError, StageError
-from limbscan.fileio import read_json, write_json
+from limbscan.fileio import read_json_dict, write_json
 from limbscan.inputs import ScanInput
 from limbscan.scanfolder import STAGE_FOLDERS, ScanFolder
 
@@ -120,14 +120,7 @@ def stage_hash(stage: Stage, config: PipelineConfig, scan_input: ScanInput,
 
 
 def read_done(scan: ScanFolder, stage: str) -> dict[str, Any] | None:
-    path = scan.done_file(stage)
-    if not path.is_file():
-        return None
-    try:
-        data = read_json(path)
-    except (OSError, ValueError):
-        return None
-    return data if isinstance(data, dict) else None
+    return read_json_dict(scan.done_file(stage))
 
 
 class PeakMemory:
@@ -273,14 +266,7 @@ def run_pipeline(
 def _write_timings(scan: ScanFolder, outcomes: Sequence[StageOutcome]) -> None:
     """Merge this run's figures into ``report/timings.json`` (stages not run keep theirs)."""
     path = scan.timings_file
-    data: dict[str, Any] = {}
-    if path.is_file():
-        try:
-            loaded = read_json(path)
-            if isinstance(loaded, dict):
-                data = loaded
-        except (OSError, ValueError):
-            data = {}
+    data = read_json_dict(path) or {}
     stages = data.get("stages", {}) if isinstance(data.get("stages"), dict) else {}
     for o in outcomes:
         if o.status == "skipped" and o.name in stages:
