@@ -11,5 +11,3 @@ dense:
   max_image_size: 960
   num_views: 24
   voxel_mm: 1.0
-smooth:
-  refine_edge_mm: 1.0

@@ -11,5 +11,3 @@ dense:
   max_image_size: 640
   num_views: 24
   voxel_mm: 1.5
-smooth:
-  refine_edge_mm: null

@@ -96,6 +96,7 @@ def bench_one(folder: Path, every: int, correct_dilation: bool = False) -> dict[
     R, t = kabsch(est, ref)
     rigid_rms = float(np.sqrt(np.mean(np.sum((est @ R.T + t - ref) ** 2, axis=1))))
     direct_rms = float(np.sqrt(np.mean(np.sum((est - ref) ** 2, axis=1))))
+    per_tag = np.sqrt(np.mean(np.sum((est @ R.T + t - ref) ** 2, axis=1).reshape(-1, 4), axis=1))
     # scale: the best similarity fit (Umeyama) between the mapped and the true corners
     ec, rc = est - est.mean(0), ref - ref.mean(0)
     scale_err = float(np.sum((ec @ R.T) * rc) / np.sum(ec * ec) - 1)
@@ -116,6 +117,7 @@ def bench_one(folder: Path, every: int, correct_dilation: bool = False) -> dict[
         "frames": len(images), "frames_used": len(cams), "tags_mapped": len(ids),
         "tags_truth": len(truth_m["markers"]),
         "corner_rms_rigid_mm": rigid_rms, "corner_rms_direct_mm": direct_rms,
+        "tag_error_rigid_mm": {i: round(float(e), 4) for i, e in zip(ids, per_tag, strict=True)},
         "scale_error_percent": 100 * scale_err,
         "centre_distance_error_percent": 100 * extent_err,
         "frames_rejected": report["frames_rejected"],

@@ -235,8 +235,10 @@ def test_landmark_roi_equals_length_roi(sphere: trimesh.Trimesh) -> None:
         test, sphere, CompareOptions(align=False, roi=RoiSpec(landmark_mm=(0, 0, 60)))
     )
     by_length = compare_meshes(test, sphere, CompareOptions(align=False, roi=RoiSpec(length_mm=R)))
-    assert by_landmark.cut_height_mm == pytest.approx(by_length.cut_height_mm, abs=1e-6)
-    assert by_landmark.figures()["volume_error_pct"] == pytest.approx(by_length.figures()["volume_error_pct"])
+    # the distal end is fitted on the icosphere's sections (within 0.02 mm of its top vertex)
+    assert by_landmark.cut_height_mm == pytest.approx(by_length.cut_height_mm, abs=0.02)
+    assert by_landmark.figures()["volume_error_pct"] == pytest.approx(
+        by_length.figures()["volume_error_pct"], abs=1e-3)
     # Only the upper half is in the ROI.
     assert by_landmark.figures()["n_reference_points"] < 0.55 * len(sphere.vertices)
 

@@ -77,7 +77,7 @@ def test_smooth_limb_removes_base_fragments_and_closes(tmp_path: Path) -> None:
     raw = raw_dense_mesh()
     assert not raw.is_watertight
     unsmoothed = smooth_limb(raw, SmoothConfig(refine_edge_mm=None, iterations=0))
-    res = smooth_limb(raw, SmoothConfig(refine_edge_mm=None))
+    res = smooth_limb(raw, SmoothConfig(refine_edge_mm=None, restore_radius_mm=None))
     for r in (unsmoothed, res):
         mesh = r.mesh
         assert mesh.is_watertight and mesh.is_winding_consistent
@@ -107,8 +107,8 @@ def test_refining_first_makes_the_shrinkage_negligible() -> None:
     roi = RoiSpec(length_mm=60.0)
     before = measure_mesh(limb, roi, n_slices=6)
     heights = [s.height_mm for s in before.slices]
-    coarse = smooth_limb(limb, SmoothConfig(refine_edge_mm=None)).mesh
-    fine = smooth_limb(limb, SmoothConfig(refine_edge_mm=0.75)).mesh
+    coarse = smooth_limb(limb, SmoothConfig(refine_edge_mm=None, restore_radius_mm=None)).mesh
+    fine = smooth_limb(limb, SmoothConfig(refine_edge_mm=0.75, restore_radius_mm=None)).mesh
     assert len(fine.faces) > 10 * len(coarse.faces)
     dv_coarse = 1 - measure_mesh(coarse, roi, 6).volume_ml / before.volume_ml
     dv_fine = 1 - measure_mesh(fine, roi, 6).volume_ml / before.volume_ml
@@ -120,6 +120,67 @@ def test_refining_first_makes_the_shrinkage_negligible() -> None:
     pf = slice_perimeters(fine, heights)
     for a, c, f in zip(before.slices, pc, pf, strict=True):
         assert abs(f.perimeter_mm / a.perimeter_mm - 1) < abs(c.perimeter_mm / a.perimeter_mm - 1) / 4
+
+
+def test_restoration_undoes_the_shrinkage_but_keeps_the_noise_removed() -> None:
+    """The default restore_radius_mm moves the vertices back by the low-pass of the
+    smoothing's normal displacement: on a clean coarse solid the paper's 20 iterations
+    then change volume and perimeters by far less than without it, and on a noisy copy
+    the result is still closer to the clean surface than the noisy input."""
+    limb = revolved_limb(r0=22.0, r1=17.0, body=60.0, n_phi=96, dz=1.5)
+    roi = RoiSpec(length_mm=60.0)
+    before = measure_mesh(limb, roi, n_slices=6)
+    plain = smooth_limb(limb, SmoothConfig(restore_radius_mm=None)).mesh
+    restored_res = smooth_limb(limb, SmoothConfig())
+    restored = restored_res.mesh
+    assert restored_res.report["restore"]["cg_converged"]
+    dv_plain = abs(measure_mesh(plain, roi, 6).volume_ml / before.volume_ml - 1)
+    after = measure_mesh(restored, roi, 6)
+    dv = abs(after.volume_ml / before.volume_ml - 1)
+    assert dv_plain > 0.01
+    assert dv < dv_plain / 10
+    # the slices of the cone away from the 5 degree kink where the cap starts (the
+    # smoothing rounds the kink, and the low-passed restoration spreads that over a few
+    # millimetres)
+    for a, b in zip(before.slices, after.slices, strict=True):
+        if a.height_mm < 45.0:
+            assert abs(b.perimeter_mm / a.perimeter_mm - 1) < 1e-3
+    # noise: +-0.3 mm along the normals, vertex by vertex
+    rng = np.random.default_rng(0)
+    noisy = limb.copy()
+    inner = noisy.vertices[:, 2] > 1.0
+    noisy.vertices[inner] += (rng.normal(0.0, 0.3, inner.sum())[:, None]
+                              * limb.vertex_normals[inner])
+    from trimesh.proximity import closest_point
+
+    def deviation(mesh: trimesh.Trimesh) -> float:
+        pts = mesh.vertices[(mesh.vertices[:, 2] > 5.0) & (mesh.vertices[:, 2] < 55.0)]
+        _, dist, _ = closest_point(limb, pts)
+        return float(np.sqrt(np.mean(dist ** 2)))
+
+    smoothed = smooth_limb(noisy, SmoothConfig()).mesh
+    assert deviation(smoothed) < 0.5 * deviation(noisy)
+
+
+def test_distal_end_ignores_a_stray_tip_vertex() -> None:
+    """The distal end is where the fitted section area reaches zero, not the highest
+    vertex: a spike of one vertex at the tip does not move the ROI or its slices."""
+    from limbscan.measurement import distal_height
+
+    limb = revolved_limb(n_phi=96, dz=1.0)
+    tip = int(np.argmax(limb.vertices[:, 2]))
+    top = float(limb.vertices[tip, 2])
+    assert distal_height(limb) == pytest.approx(top, abs=0.05)
+    spiked = limb.copy()
+    spiked.vertices[tip, 2] += 0.4
+    assert distal_height(spiked) == pytest.approx(distal_height(limb), abs=0.05)
+    roi = RoiSpec(length_mm=100.0)
+    a, b = measure_mesh(limb, roi, 10), measure_mesh(spiked, roi, 10)
+    assert b.cut_height_mm == pytest.approx(a.cut_height_mm, abs=0.05)
+    # a plain cylinder top (flat end): the fit is ill-posed and the highest vertex is used
+    flat = trimesh.creation.cylinder(radius=20.0, height=80.0, sections=64)
+    flat.apply_translation([0.0, 0.0, 40.0])
+    assert distal_height(flat) == pytest.approx(80.0)
 
 
 def test_open_ragged_bottom_is_cut_flat_and_capped() -> None:

@@ -189,10 +189,17 @@ class SmoothConfig:
     """Holes bounded by at most this many edges are closed."""
     base_margin_mm: float = 1.0
     """Everything below this height above the marker plane is removed."""
-    refine_edge_mm: float | None = 0.75
+    refine_edge_mm: float | None = None
     """Before smoothing, split edges longer than this (mm; midpoint subdivision, the
     surface does not move): the Laplacian's shrinkage grows with the square of the edge
-    length. None keeps the dense mesh's tessellation."""
+    length. None keeps the dense mesh's tessellation (the shrinkage is undone by
+    ``restore_radius_mm``; refining also weakens the smoothing of the noise)."""
+    restore_radius_mm: float | None = 2.0
+    """After smoothing, move every vertex back along its normal by the low-pass (screened
+    Poisson filter of this radius, mm) of the smoothing's normal displacement: the
+    Laplacian's shrinkage of curved skin is a slowly varying bias and is undone, the
+    noise it removed varies over a few edges and stays removed. None: the paper's
+    filter alone."""
 
 
 @dataclass(frozen=True)

@@ -21,8 +21,11 @@ Axial frame
 
 Heights
     Every ``height_mm`` (slice heights, the cut height, the distal height) is a z
-    coordinate in the axial frame. The distal end is at ``distal_height_mm`` (the
-    largest z of the mesh). Pass ``frame=`` to use one mesh's frame for another
+    coordinate in the axial frame. The distal end is at ``distal_height_mm``: where
+    the section area, fitted by a quadratic over the sections 0.5 to 3 mm below the
+    mesh's highest vertex, extrapolates to zero (exact for spherical and ellipsoidal
+    caps; one stray or smoothed tip vertex does not move the ROI and its slices), or
+    the highest vertex when that fit is ill-posed (:func:`distal_height`). Pass ``frame=`` to use one mesh's frame for another
     (e.g. a registered test mesh measured in its reference's frame) so that heights
     mean the same plane on both.
 
@@ -523,11 +526,51 @@ def _clip_above(mesh: trimesh.Trimesh, height: float, require_closed: bool = Tru
     return out, len(cap_faces)
 
 
-def _cut_height(mesh_ax: trimesh.Trimesh, roi: RoiSpec, T: np.ndarray, axis: str
-                ) -> float | None:
-    """Height of the cut plane in the axial frame (None: the whole mesh is the ROI)."""
+TIP_FIT_MM = (0.5, 3.0)
+"""Depths below the highest vertex (mm) of the sections :func:`distal_height` fits."""
+
+
+def distal_height(mesh_ax: trimesh.Trimesh, n_sections: int = 8) -> float:
+    """Height of the distal end in the axial frame.
+
+    The section area ``A(s)`` at depths ``s`` of :data:`TIP_FIT_MM` below the highest
+    vertex is fitted by a quadratic (a spherical or ellipsoidal cap is exactly
+    quadratic in ``s``) and its root nearest ``s = 0`` is the tip. Falls back to the
+    highest vertex when a section is not a closed single region, the fit is not
+    increasing, or the root lies more than 1 mm from the highest vertex."""
     z = mesh_ax.vertices[:, 2]
-    zmin, zmax = float(z.min()), float(z.max())
+    zmax = float(z.max())
+    lo, hi = TIP_FIT_MM
+    if float(np.ptp(z)) < 4.0 * hi:
+        return zmax
+    near = (z[mesh_ax.faces] > zmax - hi - 1.0).any(axis=1)
+    sub = trimesh.Trimesh(mesh_ax.vertices, mesh_ax.faces[near], process=False)
+    depths = np.linspace(lo, hi, n_sections)
+    areas = []
+    for d in depths:
+        section = _section(sub, zmax - float(d))
+        if section.open_chains or len(section.loops) != 1:
+            return zmax
+        areas.append(_section_figures(section)[1])
+    a = np.asarray(areas)
+    if np.any(np.diff(a) <= 0):
+        return zmax
+    roots = np.roots(np.polyfit(depths, a, 2))
+    roots = roots[np.abs(roots.imag) < 1e-9].real
+    if len(roots) == 0:
+        return zmax
+    root = float(roots[np.argmin(np.abs(roots))])
+    if not -1.0 <= root <= lo:
+        return zmax
+    return zmax - root
+
+
+def _cut_height(mesh_ax: trimesh.Trimesh, roi: RoiSpec, T: np.ndarray, axis: str,
+                zmax: float) -> float | None:
+    """Height of the cut plane in the axial frame (None: the whole mesh is the ROI);
+    ``zmax`` is the distal height."""
+    z = mesh_ax.vertices[:, 2]
+    zmin = float(z.min())
     span = zmax - zmin
     tol = 1e-6 * max(span, 1.0)
     if roi.length_mm is not None:
@@ -595,8 +638,8 @@ def cut_roi_axial(mesh: trimesh.Trimesh, roi: RoiSpec, axis: Axis = "base-normal
     """Cut the ROI and keep it in the axial frame (see :func:`cut_roi`)."""
     T = limb_frame(mesh, axis) if frame is None else np.asarray(frame, dtype=np.float64)
     mesh_ax = _to_frame(mesh, T)
-    zmax = float(mesh_ax.vertices[:, 2].max())
-    cut = _cut_height(mesh_ax, roi, T, axis)
+    zmax = distal_height(mesh_ax)
+    cut = _cut_height(mesh_ax, roi, T, axis, zmax)
     if cut is None:
         _check_closed(mesh_ax, "the mesh")
         roi_mesh, n_cap = mesh_ax, 0

@@ -16,7 +16,10 @@ plate, bits of the floor and floating fragments. :func:`smooth_limb`:
    (``apply_coord_laplacian_smoothing_surface_preserving``, paper: 20 iterations,
    90 degrees) to every vertex but those of the open rim, so the rim stays in its
    plane;
-5. closes the rim with a planar cap on its own vertices, so the limb is watertight
+5. moves the vertices back along their normals by the low-pass of the smoothing's
+   normal displacement (``restore_radius_mm``): the Laplacian's shrinkage of curved
+   skin is undone, the removed noise stays removed (:func:`restore_shrinkage`);
+6. closes the rim with a planar cap on its own vertices, so the limb is watertight
    and measurement can cap it at any ROI cut.
 
 PyMeshLab's OpenMP threads busy-wait on small shared machines; ``limbscan``
@@ -124,6 +127,45 @@ def laplacian_surface_preserving(mesh: trimesh.Trimesh, iterations: int, angle_d
     return _from_meshset(ms)
 
 
+def restore_shrinkage(before: np.ndarray, mesh: trimesh.Trimesh, radius_mm: float
+                      ) -> tuple[trimesh.Trimesh, dict[str, float]]:
+    """Undo the slowly varying part of a smoothing's normal displacement.
+
+    ``before`` holds the vertices before smoothing (same topology as ``mesh``). The
+    signed normal displacement ``d`` of every vertex is low-passed with a screened
+    Poisson filter, ``(I + t L) f = d`` on the mesh graph (``L`` the graph Laplacian,
+    ``t = (radius / mean edge)^2``, a kernel about ``radius_mm`` wide), solved with
+    scipy's conjugate gradients; each vertex then moves by ``f`` along its normal.
+    Open-border vertices (the base-cut rim) stay where they are.
+    """
+    from scipy import sparse
+    from scipy.sparse.linalg import cg
+
+    n = len(mesh.vertices)
+    normals = np.asarray(mesh.vertex_normals, dtype=np.float64)
+    d = np.einsum("ij,ij->i", before - mesh.vertices, normals)
+    edges = np.asarray(mesh.edges_unique)
+    h = float(np.mean(mesh.edges_unique_length))
+    rows = np.concatenate([edges[:, 0], edges[:, 1]])
+    cols = np.concatenate([edges[:, 1], edges[:, 0]])
+    adj = sparse.csr_matrix((np.ones(len(rows)), (rows, cols)), shape=(n, n))
+    lap = sparse.diags(np.asarray(adj.sum(axis=1)).ravel()) - adj
+    t = (float(radius_mm) / max(h, 1e-9)) ** 2
+    system = (sparse.identity(n, format="csr") + t * lap).tocsr()
+    f, info = cg(system, d, rtol=1e-8, maxiter=2000)
+    if info != 0:
+        log.warning("shrinkage restoration: conjugate gradients stopped after %d "
+                    "iterations without converging", info)
+    loops, _ = boundary_loops(mesh)
+    if loops:
+        f[np.concatenate(loops)] = 0.0
+    out = trimesh.Trimesh(vertices=mesh.vertices + f[:, None] * normals,
+                          faces=np.asarray(mesh.faces), process=False)
+    return out, {"radius_mm": float(radius_mm), "mean_mm": float(f.mean()),
+                 "max_abs_mm": float(np.abs(f).max()) if n else 0.0,
+                 "cg_converged": bool(info == 0)}
+
+
 def _ragged_bottom(mesh: trimesh.Trimesh, cut_h: float) -> float | None:
     """Highest point of the open boundary loops in the lowest quarter of the limb that
     do not lie in the cut plane (None when every such loop is the flat cut rim)."""
@@ -186,7 +228,12 @@ def smooth_limb(raw: trimesh.Trimesh, config: SmoothConfig) -> SmoothResult:
     n_before = len(mesh.vertices)
     mesh = laplacian_surface_preserving(mesh, config.iterations, config.angle_deg)
     timings["smooth_s"] = time.perf_counter() - t
-    if len(mesh.vertices) == n_before and n_before:
+    same_topology = len(mesh.vertices) == n_before and n_before > 0
+    if same_topology and config.restore_radius_mm and config.iterations > 0:
+        t = time.perf_counter()
+        mesh, report["restore"] = restore_shrinkage(before, mesh, config.restore_radius_mm)
+        timings["restore_s"] = time.perf_counter() - t
+    if same_topology:
         disp = np.linalg.norm(mesh.vertices - before, axis=1)
         report["displacement_mm"] = {"mean": float(disp.mean()), "p95": float(np.quantile(disp, 0.95)),
                                      "max": float(disp.max())}
