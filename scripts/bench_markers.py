@@ -60,12 +60,25 @@ def kabsch(src: np.ndarray, dst: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return R, cd - R @ cs
 
 
-def bench_one(folder: Path, every: int, correct_dilation: bool = False) -> dict[str, Any]:
+def linear_light_blur(img: np.ndarray, sigma: float) -> np.ndarray:
+    """What a real camera does and the renderer does not: blur in linear light, then the
+    sRGB tone curve."""
+    lin = (img.astype(np.float32) / 255.0)
+    lin = np.where(lin <= 0.04045, lin / 12.92, ((lin + 0.055) / 1.055) ** 2.4)
+    lin = cv2.GaussianBlur(lin, (0, 0), sigma)
+    enc = np.where(lin <= 0.0031308, 12.92 * lin, 1.055 * np.power(lin, 1 / 2.4) - 0.055)
+    return np.clip(np.rint(255.0 * enc), 0, 255).astype(np.uint8)
+
+
+def bench_one(folder: Path, every: int, correct_dilation: bool = True, tone: str = "linear",
+              linear_blur: float = 0.0) -> dict[str, Any]:
     truth_m = read_json(folder / "ground_truth" / "markers.json")
     truth_c = read_json(folder / "ground_truth" / "cameras.json")
     gt_frames = {f["index"]: f for f in truth_c["frames"]}
     wanted = {i for i in gt_frames if i % every == 0}
     images = decoded_frames(next(folder.glob("video.*")), wanted)
+    if linear_blur > 0:
+        images = {i: linear_light_blur(img, linear_blur) for i, img in images.items()}
     scan_input: ScanInput = inspect_folder(folder)
 
     def frames_stage(scan: ScanFolder, config: PipelineConfig, si: ScanInput) -> dict[str, Any]:
@@ -81,7 +94,8 @@ def bench_one(folder: Path, every: int, correct_dilation: bool = False) -> dict[
         stages = (Stage("frames", frames_stage, ("frames",)),
                   Stage("markers", "limbscan.stages.markers:map_markers", ("markers",)))
         t0 = time.perf_counter()
-        config = PipelineConfig(markers=MarkersConfig(correct_dilation=correct_dilation))
+        config = PipelineConfig(markers=MarkersConfig(correct_dilation=correct_dilation,
+                                                      image_tone=tone))  # type: ignore[arg-type]
         outcomes = run_pipeline(scan, config, scan_input, stages=stages)
         seconds = next(o.seconds for o in outcomes if o.name == "markers")
         elapsed = time.perf_counter() - t0
@@ -138,7 +152,13 @@ def main() -> int:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--every", type=int, default=5, help="use every N-th ground-truth frame")
     ap.add_argument("--cache", type=Path, default=Path("/tmp/limbscan-cache"))
-    ap.add_argument("--correct-dilation", action="store_true", help="markers.correct_dilation: true")
+    ap.add_argument("--no-correct-dilation", dest="correct_dilation", action="store_false",
+                    help="markers.correct_dilation: false")
+    ap.add_argument("--tone", choices=["linear", "srgb"], default="linear",
+                    help="markers.image_tone")
+    ap.add_argument("--linear-blur", type=float, default=0.0, metavar="SIGMA",
+                    help="degrade the frames: Gaussian blur of SIGMA px in linear light, "
+                         "then the sRGB tone curve (as a real camera)")
     ap.add_argument("--out", type=Path, default=Path("/tmp/limbscan-bench/markers"))
     args = ap.parse_args()
     results: dict[str, Any] = {}
@@ -150,12 +170,15 @@ def main() -> int:
             if code != 0:
                 print(f"synth {ph} failed ({code})", file=sys.stderr)
                 continue
-        results[ph] = bench_one(folder, args.every, args.correct_dilation)
+        results[ph] = bench_one(folder, args.every, args.correct_dilation, args.tone,
+                                args.linear_blur)
         print(ph, json.dumps(results[ph], indent=1))
     targets = {"corner_rms_rigid_mm": 0.05, "camera_centre_median_mm": 0.5, "scale_error_percent": 0.05,
                "rotation_median_deg": 0.1}
     write_json(args.out / "bench_markers.json", {"preset": args.preset, "seed": args.seed,
                                                  "correct_dilation": args.correct_dilation,
+                                                 "image_tone": args.tone,
+                                                 "linear_blur_px": args.linear_blur,
                                                  "every": args.every, "targets": targets, "results": results})
     keys = ["frames_used", "tags_mapped", "corner_rms_rigid_mm", "corner_rms_direct_mm",
             "scale_error_percent", "centre_distance_error_percent", "camera_centre_median_mm",

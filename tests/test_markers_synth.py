@@ -17,7 +17,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from limbscan.config import PipelineConfig
+from limbscan.config import MarkersConfig, PipelineConfig
 from limbscan.fileio import read_json, write_json
 from limbscan.inputs import ScanInput, inspect_folder
 from limbscan.runner import Stage, run_pipeline
@@ -73,3 +73,18 @@ def test_markers_on_synth_scan(synth_scan: Callable[..., Path], tmp_path: Path) 
         assert cam["rms_px"] < 1.0
     assert np.median(centre) <= 0.5
     assert np.median(rot) <= 0.1
+    # the frames are rendered like a camera (blur in linear light, then the sRGB curve):
+    # the outline dilation was measured and removed; without it the markers look smaller
+    # than they are and the map comes out too large
+    report = read_json(scan.markers_report)
+    assert report["outline_dilation"]["frames_measured"] >= 0.5 * len(images)
+    assert report["outline_dilation"]["median_px"] < -0.1
+    plain = ScanFolder(folder, tmp_path / "plain")
+    run_pipeline(plain, PipelineConfig(markers=MarkersConfig(correct_dilation=False)), scan_input,
+                 stages=(Stage("frames", frames, ("frames",)),
+                         Stage("markers", "limbscan.stages.markers:map_markers", ("markers",))))
+    mp0 = read_json(plain.marker_map)
+    est0 = np.concatenate([np.array(mp0["markers"][i]["corners_mm"]) for i in ids])
+    c0 = est0.mean(0)
+    scale0 = np.sqrt(np.sum((ref - cr) ** 2) / np.sum((est0 - c0) ** 2))
+    assert 1 - scale0 > 0.005  # uncorrected: more than 0.5 % too large (measured: 2 %)

@@ -167,7 +167,10 @@ def test_projected_marker_corners_match_aruco_detections() -> None:
     try:
         poses = cm.still_poses(np.random.default_rng(3), 3, 500.0, 80.0)
         for pose in poses[1:]:  # eye-level and high ring
-            img = renderer.render(K, pose.R, pose.t)
+            # geometry check on linear light: the sRGB-encoded frame shows the camera-like
+            # shrinking of blurred black outlines (about 0.3 px), which is stage C's job
+            lin = renderer.render_linear(K, pose.R, pose.t)
+            img = np.clip(np.rint(255.0 * lin), 0, 255).astype(np.uint8)
             found, ids, _ = _detector().detectMarkers(cv2.cvtColor(img, cv2.COLOR_RGB2GRAY))
             assert ids is not None and len(ids) >= 10
             for c, mid in zip(found, ids.ravel(), strict=True):
@@ -288,7 +291,8 @@ def test_distorted_render_matches_opencv_projection() -> None:
     renderer = Renderer(scene, dmap.canvas_width, dmap.canvas_height)
     try:
         pose = cm.still_poses(np.random.default_rng(3), 3, 500.0, 80.0)[2]
-        img = dmap.apply(renderer.render(dmap.canvas_K, pose.R, pose.t))
+        lin = dmap.apply(renderer.render_linear(dmap.canvas_K, pose.R, pose.t))
+        img = np.clip(np.rint(255.0 * lin), 0, 255).astype(np.uint8)  # geometry: linear light
     finally:
         renderer.release()
     assert img.shape == (1080, 1920, 3)

@@ -88,7 +88,7 @@ class MarkerDetector:
 
     def __init__(self, dictionary: str, expected_ids: Iterable[int] | None = None,
                  min_side_px: float = 8.0, min_side_ratio: float = 0.2, min_cell_px: float = 2.0,
-                 correct_dilation: bool = False) -> None:
+                 correct_dilation: bool = False, tone: str = "linear") -> None:
         self.dictionary_name = dictionary
         self.dictionary = get_dictionary(dictionary)
         n = dictionary_size(self.dictionary)
@@ -102,6 +102,9 @@ class MarkerDetector:
         self.min_side_ratio = min_side_ratio
         self.min_cell_px = min_cell_px
         self.correct_dilation = correct_dilation
+        if tone not in ("linear", "srgb"):
+            raise ConfigError(f"unknown image tone {tone!r}", "use 'linear' or 'srgb'")
+        self.tone = tone
         self._cell_cache: dict[int, np.ndarray] = {}
         params = cv2.aruco.DetectorParameters()
         params.cornerRefinementMethod = cv2.aruco.CORNER_REFINE_SUBPIX
@@ -126,6 +129,7 @@ class MarkerDetector:
             return out
         found: dict[int, list[np.ndarray]] = {}
         deltas: list[float] = []
+        edges = srgb_to_linear(gray) if self.tone == "srgb" else gray
         for c, i in zip(corners, ids.ravel(), strict=True):
             found.setdefault(int(i), []).append(np.asarray(c, np.float64).reshape(4, 2))
         for tag_id, quads in sorted(found.items()):
@@ -141,7 +145,7 @@ class MarkerDetector:
                 out.rejected.append({"id": tag_id, "reason": reason})
                 continue
             undistort = (K, dist) if K is not None and dist is not None and np.any(dist != 0) else None
-            refined = refine_corners(gray, quads[0], self.dictionary.markerSize + 2, undistort=undistort,
+            refined = refine_corners(edges, quads[0], self.dictionary.markerSize + 2, undistort=undistort,
                                      black=self._cells(tag_id) if self.correct_dilation else None)
             if refined is None:
                 out.rejected.append({"id": tag_id, "reason": "edges not straight (occluded or damaged)"})
@@ -154,11 +158,26 @@ class MarkerDetector:
         if len(deltas) >= 2 and out.tags:
             # one shift per image: the tone curve and blur are the image's, the toner the print's
             out.dilation_px = float(np.median(deltas))
-            tag_ids = sorted(out.tags)
-            stacked = np.stack([out.tags[i] for i in tag_ids])
-            moved = stacked - out.dilation_px * _edge_offsets(stacked)
-            out.tags = {i: moved[k] for k, i in enumerate(tag_ids)}
+            out.tags = remove_dilation(out.tags, out.dilation_px)
         return out
+
+
+def remove_dilation(tags: FrameObservations, dilation_px: float) -> FrameObservations:
+    """The tags' corners with every side moved inward by ``dilation_px`` (px)."""
+    if not tags:
+        return tags
+    tag_ids = sorted(tags)
+    stacked = np.stack([tags[i] for i in tag_ids])
+    moved = stacked - dilation_px * _edge_offsets(stacked)
+    return {i: moved[k] for k, i in enumerate(tag_ids)}
+
+
+def srgb_to_linear(gray: np.ndarray) -> np.ndarray:
+    """8-bit sRGB-encoded grey levels to linear light on the same 0-255 scale (float32),
+    the IEC 61966-2-1 transfer function."""
+    v = np.asarray(gray, np.float32) / 255.0
+    lin = np.where(v <= 0.04045, v / 12.92, ((v + 0.055) / 1.055) ** 2.4)
+    return (255.0 * lin).astype(np.float32)
 
 
 def undistort_points(pts: np.ndarray, K: np.ndarray, dist: np.ndarray) -> np.ndarray:
@@ -172,14 +191,21 @@ def undistort_points(pts: np.ndarray, K: np.ndarray, dist: np.ndarray) -> np.nda
 def refine_corners(gray: np.ndarray, quad: np.ndarray, cells: int, iterations: int = 3,
                    max_line_rms_px: float = 0.35,
                    undistort: tuple[np.ndarray, np.ndarray] | None = None,
-                   black: np.ndarray | None = None) -> tuple[np.ndarray, float, float | None] | None:
+                   black: np.ndarray | None = None, min_window_px: float = 1.25,
+                   min_contrast: float = 5.0) -> tuple[np.ndarray, float, float | None] | None:
     """Corners as intersections of straight lines fitted to the four outer edges.
 
     OpenCV's corner refinements pull the corners of a blurred black square inward by
     a few tenths of a pixel, which biases the scale by about one per cent for small
     markers. Here every side is sampled away from its corners; along each sample's
-    normal the edge sits at the centroid of the (dark-to-light) intensity gradient;
-    a total-least-squares line through those edge points per side and the
+    normal (a window of +-0.45 border cells, at least +-``min_window_px``) the edge
+    sits where the profile crosses the mean of its black and white ends (unbiased for
+    any symmetric blur; profiles with less than ``min_contrast`` grey levels between
+    the ends stay put). On `limbscan synth` frames against the projected ground truth
+    this keeps the edges of 16-30 px markers within +0.007 px of the truth; the
+    centroid of the gradient over the former +-0.5 px minimum window pulled markers
+    under 20 px inward by 0.03 px (0.4 % of their size, the whole map's scale
+    following). A total-least-squares line through those edge points per side and the
     intersections of neighbouring lines give the corners. ``cells`` is the number of
     modules across the marker (bits + 2 border cells). Returns the corners, their
     standard error (px) propagated from the scatter of the edge points about their
@@ -207,21 +233,27 @@ def refine_corners(gray: np.ndarray, quad: np.ndarray, cells: int, iterations: i
             n = -n
         # the border cell's width across this side (foreshortened views squeeze it)
         extent = float(np.max((a - quad) @ n))
-        half = float(np.clip(0.45 * extent / cells, 0.5, 4.0))
+        half = float(np.clip(0.45 * extent / cells, min_window_px, 4.0))
         offs = np.arange(-half, half + 1e-9, 0.125 if half < 1.0 else 0.25)
         ts = np.linspace(0.2, 0.8, max(6, int(np.linalg.norm(b - a) / 1.5)))
         pts = a + ts[:, None] * (b - a)
         shift = np.zeros(len(pts))
+        rows = np.arange(len(pts))
         for _ in range(iterations):
             base = pts + shift[:, None] * n
             samples = base[:, None, :] + offs[None, :, None] * n  # (m, k, 2)
             prof = cv2.remap(img, samples[..., 0].astype(np.float32), samples[..., 1].astype(np.float32),
                              cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
-            grad = np.clip(np.diff(prof, axis=1), 0.0, None)  # dark inside -> light outside
-            mid = 0.5 * (offs[1:] + offs[:-1])
-            weight = grad.sum(axis=1)
-            ok = weight > 1e-3
-            step = np.where(ok, (grad * mid).sum(axis=1) / np.maximum(weight, 1e-9), 0.0)
+            # dark inside -> light outside: the edge is where the profile crosses the
+            # mean of its two ends (the black and the white level)
+            dark, light = prof[:, :2].mean(axis=1), prof[:, -2:].mean(axis=1)
+            level = 0.5 * (dark + light)
+            j = np.clip(np.argmax(prof >= level[:, None], axis=1), 1, len(offs) - 1)
+            p0, p1 = prof[rows, j - 1], prof[rows, j]
+            rise = p1 - p0
+            frac = np.clip((level - p0) / np.where(np.abs(rise) > 1e-6, rise, 1e-6), 0.0, 1.0)
+            ok = light - dark > min_contrast
+            step = np.where(ok, offs[j - 1] + frac * (offs[j] - offs[j - 1]), 0.0)
             shift += np.clip(step, -1.0, 1.0)
         good = np.abs(shift) < 3.0
         if good.sum() < max(4, 0.6 * len(pts)):
@@ -763,6 +795,63 @@ def free_side_lengths(m: MarkerMap, observations: Mapping[str, FrameObservations
     return out
 
 
+def _fit_square(P: np.ndarray, size_mm: float) -> np.ndarray:
+    """Pose (4x4, tag -> map) of the square of side ``size_mm`` nearest the 4 points
+    ``P`` (rigid Kabsch fit, no scale)."""
+    Q = square_points(size_mm)
+    cp, cq = P.mean(axis=0), Q.mean(axis=0)
+    U, _, Vt = np.linalg.svd((Q - cq).T @ (P - cp))
+    D = np.diag([1.0, 1.0, float(np.sign(np.linalg.det(Vt.T @ U.T)))])
+    R = Vt.T @ D @ U.T
+    return pose_matrix(R, cp - R @ cq)
+
+
+def _tag_error(T_tag: np.ndarray, views: Sequence[tuple[np.ndarray, np.ndarray]], K: np.ndarray,
+               size_mm: float) -> float:
+    """Reprojection RMS (px) of a tag at pose ``T_tag`` in the (camera pose, corners) views."""
+    obj = (T_tag @ np.c_[square_points(size_mm), np.ones(4)].T).T[:, :3]
+    return rms(np.concatenate([project(K, Tc, obj) - uv for Tc, uv in views]))
+
+
+def retriangulate_tags(m: MarkerMap, observations: Mapping[str, FrameObservations],
+                       K: np.ndarray, passes: int = 2) -> int:
+    """Re-place every tag from all the registered images that see it.
+
+    :func:`build_map` places a tag from the first image that shows it, so a small or
+    oblique tag can start millimetres off (its single-view pose is poorly determined
+    along the viewing ray), far enough for the robust bundle adjustment to treat its
+    good observations as outliers. Here its corners are triangulated (DLT) from every
+    registered image, a square of the known side is fitted to them, and that pose
+    replaces the first one when it reprojects better; the images are then re-registered
+    on the new map. Returns the number of tags moved."""
+    moved: set[int] = set()
+    for _ in range(passes):
+        changed = 0
+        for tag_id in list(m.tags):
+            views = [(m.cameras[n], t[tag_id]) for n, t in observations.items()
+                     if n in m.cameras and tag_id in t]
+            if len(views) < 2:
+                continue
+            P = np.stack([triangulate(K, [v[0] for v in views], np.stack([v[1][k] for v in views]))
+                          for k in range(4)])
+            if not np.all(np.isfinite(P)):
+                continue
+            T_new = _fit_square(P, m.size_mm)
+
+            if _tag_error(T_new, views, K, m.size_mm) < _tag_error(m.tags[tag_id], views, K, m.size_mm):
+                m.tags[tag_id] = T_new
+                moved.add(tag_id)
+                changed += 1
+        for n, t in observations.items():
+            if n in m.cameras:
+                T = _camera_from_map(t, m, K)
+                if T is not None:
+                    m.cameras[n] = T
+        if not changed:
+            break
+    return len(moved)
+
+
 # ---------------------------------------------------------------------------- whole solve
 @dataclass
 class MapSolution:
@@ -795,6 +884,7 @@ def solve_map(observations: Mapping[str, FrameObservations], K: np.ndarray, size
     rejected: dict[str, str] = {n: "no usable markers" for n, t in obs.items() if not t}
     obs = {n: t for n, t in obs.items() if t}
     m = build_map(obs, K, size_mm)
+    retriangulate_tags(m, obs, K)
     for n in obs:
         if n not in m.cameras:
             rejected[n] = "could not be registered to the map"

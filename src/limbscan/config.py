@@ -108,9 +108,23 @@ class MarkersConfig:
     """Tags seen in fewer frames than this are left out of the map."""
     weight_by_precision: bool = True
     """Weight each marker observation by the precision of its fitted edges."""
-    correct_dilation: bool = False
-    """Remove the apparent growth of the black outlines (tone curve after blur, toner
-    spread) measured against the inner edges of the marker border (experimental)."""
+    correct_dilation: bool = True
+    """Remove the apparent growth or shrinkage of the black outlines, measured per image
+    against the inner edges of the marker border (opposite polarity, so they move the
+    other way). A camera blurs in linear light and then applies its tone curve, which
+    moves the 50 % level of every edge into the black: uncorrected, the markers look
+    about 0.3 px smaller and the whole map comes out about 2 % too large (`limbscan
+    synth` renders this way); toner spread on the print does the opposite."""
+    unmeasured_dilation_sigma_factor: float = 10.0
+    """With ``correct_dilation``, frames whose own dilation cannot be measured (markers
+    too small for the inner border edges) get the scan's median and their corner
+    standard errors multiplied by this in the bundle adjustment (needs
+    ``weight_by_precision``)."""
+    image_tone: Literal["linear", "srgb"] = "linear"
+    """'srgb' linearises the grey levels with the sRGB curve before the edges are
+    located (an alternative to ``correct_dilation`` when the tone curve is known to be
+    sRGB; the video codec's filtering in encoded values leaves +0.09 % of scale);
+    'linear' uses them as they are."""
 
 
 @dataclass(frozen=True)

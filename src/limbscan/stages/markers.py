@@ -60,6 +60,29 @@ def _suggest_dictionary(frames: list[Path], current: str) -> str | None:
     return None
 
 
+def _fill_dilation(observations: dict[str, aruco.FrameObservations],
+                   dilations: dict[str, float]) -> dict[str, Any]:
+    """Give the frames whose own outline dilation could not be measured (markers too
+    small or too oblique for the inner border edges) the scan's median: one camera,
+    one tone curve, one print."""
+    report: dict[str, Any] = {"frames_measured": len(dilations), "frames_given_median": 0,
+                              "median_px": None}
+    if not dilations:
+        log.warning("the markers' outline dilation could not be measured in any frame "
+                    "(markers too small); corners are left uncorrected")
+        return report
+    median = float(np.median(list(dilations.values())))
+    report["median_px"] = round(median, 4)
+    report["p10_p90_px"] = [round(float(v), 4) for v in np.percentile(list(dilations.values()), [10, 90])]
+    for name, tags in observations.items():
+        if tags and name not in dilations:
+            observations[name] = aruco.remove_dilation(tags, median)
+            report["frames_given_median"] += 1
+    log.info("marker outline dilation %.3f px (median of %d frames; given to %d more)",
+             median, len(dilations), report["frames_given_median"])
+    return report
+
+
 def map_markers(scan: ScanFolder, config: PipelineConfig, scan_input: ScanInput) -> dict[str, Any]:
     cfg = config.markers
     spec = scan_input.info.markers
@@ -70,11 +93,12 @@ def map_markers(scan: ScanFolder, config: PipelineConfig, scan_input: ScanInput)
     camera, camera_path = load_frames_camera(scan, scan_input)
     K, dist = camera.K, camera.dist
     detector = aruco.MarkerDetector(spec.dictionary, cfg.marker_ids or None, cfg.min_marker_px,
-                                    correct_dilation=cfg.correct_dilation)
+                                    correct_dilation=cfg.correct_dilation, tone=cfg.image_tone)
 
     observations: dict[str, aruco.FrameObservations] = {}
     sigmas: dict[str, dict[int, float]] = {}
     detection_rejects: dict[str, list[dict[str, Any]]] = {}
+    dilations: dict[str, float] = {}
     for path in progress(frames, "detecting markers"):
         img = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
         if img is None:
@@ -88,8 +112,11 @@ def map_markers(scan: ScanFolder, config: PipelineConfig, scan_input: ScanInput)
         result = detector.detect(img, K, dist if camera.has_distortion else None)
         observations[path.name] = result.tags
         sigmas[path.name] = result.sigma
+        if result.dilation_px is not None:
+            dilations[path.name] = result.dilation_px
         if result.rejected:
             detection_rejects[path.name] = result.rejected
+    dilation_report = _fill_dilation(observations, dilations) if cfg.correct_dilation else None
 
     n_seen = sum(1 for t in observations.values() if t)
     if n_seen == 0:
@@ -110,9 +137,15 @@ def map_markers(scan: ScanFolder, config: PipelineConfig, scan_input: ScanInput)
                                 "together in one frame",
                          "add views that show neighbouring tags of different groups together")
 
+    ba_sigmas = sigmas
+    if cfg.correct_dilation and dilations:
+        # the frames given the scan's median dilation carry the least certain scale
+        f = cfg.unmeasured_dilation_sigma_factor
+        ba_sigmas = {n: (t if n in dilations else {i: v * f for i, v in t.items()})
+                     for n, t in sigmas.items()}
     sol = aruco.solve_map(usable, K, spec.size_mm, cfg.loss, cfg.loss_scale_px,
                           cfg.max_observation_rms_px, cfg.max_frame_rms_px, cfg.min_tag_frames,
-                          sigmas if cfg.weight_by_precision else None)
+                          ba_sigmas if cfg.weight_by_precision else None)
     m = sol.map
     if len(m.cameras) < cfg.min_frames:
         raise StageError(STAGE, f"only {len(m.cameras)} of {len(frames)} frames fit the marker map "
@@ -125,6 +158,8 @@ def map_markers(scan: ScanFolder, config: PipelineConfig, scan_input: ScanInput)
     write_json(scan.marker_cameras, cameras_json(m, sol, usable, sigmas))
     report = build_report(m, sol, frames, observations, detection_rejects, free_sides, spec.dictionary,
                           str(camera_path))
+    report["outline_dilation"] = dilation_report
+    report["outline_dilation_per_frame_px"] = {n: round(v, 4) for n, v in sorted(dilations.items())}
     write_json(scan.markers_report, report)
     write_bytes(scan.markers_plot, plot_map(m))
     log.info("marker map: %d tags, %d/%d frames, RMS %.3f px, planarity %.3f mm",

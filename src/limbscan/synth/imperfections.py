@@ -1,5 +1,8 @@
 """Camera imperfections applied to rendered frames: lens distortion, motion blur,
-exposure variation and sensor noise. Each is switchable and driven by a seeded RNG."""
+exposure variation and sensor noise. Each is switchable and driven by a seeded RNG.
+
+Frames stay in linear light (float) through distortion and motion blur, as in a camera,
+and are encoded with the sRGB tone curve by :func:`apply_exposure_and_noise`."""
 
 from __future__ import annotations
 
@@ -35,15 +38,15 @@ def apply_motion_blur(img: np.ndarray, length_px: float, angle_rad: float) -> np
 
 def apply_exposure_and_noise(img: np.ndarray, gain: float, rng: np.random.Generator | None,
                              read_sigma: float, shot_scale: float) -> np.ndarray:
-    """Scale the linear intensity by ``gain`` and add Gaussian read and shot noise (in 8-bit
-    units); returns uint8. Per-value look-up tables keep this cheap at 4K."""
-    levels = np.arange(256, dtype=np.float64)
-    exposed = 255.0 * np.clip((levels / 255.0) ** 2.2 * gain, 0.0, 1.0) ** (1 / 2.2)
-    if rng is None or (read_sigma <= 0 and shot_scale <= 0):
-        return np.clip(np.rint(exposed), 0, 255).astype(np.uint8)[img]
-    sigma = np.sqrt(read_sigma**2 + shot_scale * exposed).astype(np.float32)
-    f = exposed.astype(np.float32)[img]
-    f += sigma[img] * rng.standard_normal(img.shape, dtype=np.float32)
+    """Scale the linear-light image ``img`` (float, [0, 1]) by ``gain``, encode it with the
+    sRGB tone curve, and add Gaussian read and shot noise (in 8-bit units); returns
+    uint8."""
+    from limbscan.synth.render import linear_to_srgb
+
+    f = linear_to_srgb(np.asarray(img, np.float32) * np.float32(gain))
+    if rng is not None and (read_sigma > 0 or shot_scale > 0):
+        sigma = np.sqrt(np.float32(read_sigma**2) + np.float32(shot_scale) * f)
+        f += sigma * rng.standard_normal(img.shape, dtype=np.float32)
     np.rint(f, out=f)
     np.clip(f, 0, 255, out=f)
     return f.astype(np.uint8)

@@ -69,11 +69,11 @@ void main() {
         vec3 cz = texture(tex, v_pos.xy / tile_mm + vec2(0.71, 0.53)).rgb;
         col = cx * w.x + cy * w.y + cz * w.z;
     }
-    vec3 lin = pow(col, vec3(2.2));
+    vec3 lin = col;  // textures hold linear light
     float sky = 0.5 + 0.5 * n.z;
     float light = ambient * (0.75 + 0.25 * sky)
                 + (1.0 - ambient) * (0.8 * max(dot(n, sun_dir), 0.0) + 0.2 * max(dot(n, fill_dir), 0.0));
-    f_color = vec4(pow(lin * light, vec3(1.0 / 2.2)), 1.0);
+    f_color = vec4(lin * light, 1.0);  // linear light; encoded after blur and exposure
 }
 """
 
@@ -233,6 +233,23 @@ def create_context() -> Any:
                                "libgl1-mesa-dri (scripts/setup.sh does this)") from exc
 
 
+def srgb_to_linear(img: np.ndarray) -> np.ndarray:
+    """0-255 sRGB-encoded values to linear light in [0, 1] (IEC 61966-2-1), float32."""
+    v = np.asarray(img, np.float32) / 255.0
+    return np.where(v <= 0.04045, v / 12.92, ((v + 0.055) / 1.055) ** 2.4).astype(np.float32)
+
+
+def linear_to_srgb(lin: np.ndarray) -> np.ndarray:
+    """Linear light (clipped to [0, 1]) to sRGB-encoded values on a 0-255 scale, float32."""
+    v = np.clip(np.asarray(lin, np.float32), 0.0, 1.0)
+    return (255.0 * np.where(v <= 0.0031308, 12.92 * v,
+                             1.055 * np.power(v, 1.0 / 2.4) - 0.055)).astype(np.float32)
+
+
+def linear_to_srgb8(lin: np.ndarray) -> np.ndarray:
+    return np.clip(np.rint(linear_to_srgb(lin)), 0, 255).astype(np.uint8)
+
+
 class Renderer:
     """Renders a :class:`Scene` at a fixed size; one GL context per renderer."""
 
@@ -258,16 +275,17 @@ class Renderer:
             fmt = (vbo, "3f 3f 2f", "in_pos", "in_normal", "in_uv")
             vao = ctx.vertex_array(self.prog, [fmt], index_buffer=ibo)
             id_vao = ctx.vertex_array(self.id_prog, [(vbo, "3f 20x", "in_pos")], index_buffer=ibo)
-            img = np.ascontiguousarray(d.texture)
-            tex = ctx.texture((img.shape[1], img.shape[0]), 3, img.tobytes(), alignment=1)
+            img = np.ascontiguousarray(srgb_to_linear(d.texture).astype("f2"))
+            tex = ctx.texture((img.shape[1], img.shape[0]), 3, img.tobytes(), dtype="f2")
             tex.build_mipmaps()
             tex.filter = (moderngl.LINEAR_MIPMAP_LINEAR, moderngl.LINEAR)
             tex.anisotropy = ANISOTROPY
             tex.repeat_x = tex.repeat_y = d.repeat
             self.items.append((d, vao, id_vao, tex))
-        self.fbo = ctx.framebuffer(color_attachments=[ctx.renderbuffer((width, height), 4, samples=samples)],
-                                   depth_attachment=ctx.depth_renderbuffer((width, height), samples=samples))
-        self.resolved = ctx.framebuffer(color_attachments=[ctx.renderbuffer((width, height), 4)])
+        self.fbo = ctx.framebuffer(
+            color_attachments=[ctx.renderbuffer((width, height), 4, samples=samples, dtype="f2")],
+            depth_attachment=ctx.depth_renderbuffer((width, height), samples=samples))
+        self.resolved = ctx.framebuffer(color_attachments=[ctx.renderbuffer((width, height), 4, dtype="f2")])
         self.id_fbo = ctx.framebuffer(color_attachments=[ctx.renderbuffer((width, height), 4)],
                                       depth_attachment=ctx.depth_renderbuffer((width, height)))
 
@@ -278,14 +296,20 @@ class Renderer:
         return mvp.T.astype("f4").tobytes()
 
     def render(self, K: np.ndarray, R: np.ndarray, t: np.ndarray) -> np.ndarray:
-        """An (H, W, 3) uint8 RGB image."""
+        """An (H, W, 3) uint8 RGB image (sRGB-encoded :meth:`render_linear`)."""
+        return linear_to_srgb8(self.render_linear(K, R, t))
+
+    def render_linear(self, K: np.ndarray, R: np.ndarray, t: np.ndarray) -> np.ndarray:
+        """An (H, W, 3) float32 RGB image in linear light (texture filtering and the
+        multisample resolve happen in linear light, as a lens blurs)."""
         import moderngl
 
         mvp = self._mvp(K, R, t)
         self.fbo.use()
         self.ctx.enable(moderngl.DEPTH_TEST)
         self.ctx.disable(moderngl.CULL_FACE)
-        self.fbo.clear(*self.scene.sky, 1.0, depth=1.0)
+        sky = srgb_to_linear(np.asarray(self.scene.sky, np.float64) * 255.0)
+        self.fbo.clear(*map(float, sky), 1.0, depth=1.0)
         self.prog["mvp"].write(mvp)
         for d, vao, _, tex in self.items:
             tex.use(0)
@@ -293,9 +317,9 @@ class Renderer:
             self.prog["tile_mm"].value = d.tile_mm
             vao.render(moderngl.TRIANGLES)
         self.ctx.copy_framebuffer(self.resolved, self.fbo)
-        raw = self.resolved.read(components=3, alignment=1)
-        img = np.frombuffer(raw, np.uint8).reshape(self.height, self.width, 3)
-        return np.ascontiguousarray(img[::-1])
+        raw = self.resolved.read(components=3, alignment=1, dtype="f2")
+        img = np.frombuffer(raw, np.float16).reshape(self.height, self.width, 3)
+        return np.ascontiguousarray(img[::-1], dtype=np.float32)
 
     def render_ids(self, K: np.ndarray, R: np.ndarray, t: np.ndarray) -> np.ndarray:
         """An (H, W) uint8 image of object ids (ID_BACKGROUND, ID_BASE, ID_LIMB)."""

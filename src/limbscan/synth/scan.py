@@ -269,7 +269,7 @@ def _render_into(tmp: Path, phantom: Phantom, phantom_name: str, cfg: SynthConfi
     try:
         for rec in progress(records, "rendering frames"):
             pose = rec.pose
-            img = renderer.render(render_K, pose.R, pose.t)
+            img = renderer.render_linear(render_K, pose.R, pose.t)
             if dmap:
                 img = dmap.apply(img)
             if rec.index % cfg.mask_every == 0:
