@@ -25,9 +25,9 @@ Heights
     the section area, fitted by a quadratic over the sections 0.5 to 3 mm below the
     mesh's highest vertex, extrapolates to zero (exact for spherical and ellipsoidal
     caps; one stray or smoothed tip vertex does not move the ROI and its slices), or
-    the highest vertex when that fit is ill-posed (:func:`distal_height`). Pass ``frame=`` to use one mesh's frame for another
-    (e.g. a registered test mesh measured in its reference's frame) so that heights
-    mean the same plane on both.
+    the highest vertex when that fit is ill-posed (:func:`distal_height`). Pass
+    ``frame=`` to use one mesh's frame for another (e.g. a registered test mesh
+    measured in its reference's frame) so that heights mean the same plane on both.
 
 ROI (``limbscan.inputs.RoiSpec``)
     From the distal end down to a cut plane perpendicular to the axis:
