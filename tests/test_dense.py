@@ -178,7 +178,7 @@ def _scan_folder(tmp_path: Path, views: list[View], empty_masks: bool = False
     scan = ScanFolder(folder, tmp_path / "work")
     scan.create()
     sfm = scan.final_stage_dir("sfm")
-    _write_model(sfm / "sparse", views)
+    _write_model(sfm / "model", views)
     (sfm / "images").mkdir(parents=True)
     (sfm / "masks").mkdir(parents=True)
     for v in views:

@@ -5,7 +5,7 @@ Layout (``<work>/``)::
     01_frames/   images/frame_XXXXXX.png, camera.json, report.json, sharpness.png
     02_masks/    masks/frame_XXXXXX.png, report.json, contact_sheet.jpg
     03_markers/  map.json, cameras.json, report.json, map.png
-    04_sfm/      database.db, sparse/ (COLMAP model, marker frame, mm), images/, masks/,
+    04_sfm/      database.db, model/ + model_txt/ (COLMAP model, marker frame, mm), images/, masks/,
                  report.json
     05_dense/    points.ply, mesh.ply, report.json, previews/
     06_mesh/     limb.ply, report.json
@@ -200,7 +200,7 @@ class ScanFolder:
     @property
     def sfm_model_dir(self) -> Path:
         """The aligned COLMAP model (marker frame, mm)."""
-        return self.stage_dir("sfm") / "sparse"
+        return self.stage_dir("sfm") / "model"
 
     @property
     def sfm_images_dir(self) -> Path:
@@ -219,7 +219,7 @@ class ScanFolder:
     @property
     def sfm_model_txt_dir(self) -> Path:
         """The same model as ``sfm_model_dir``, in COLMAP's text format."""
-        return self.stage_dir("sfm") / "sparse_txt"
+        return self.stage_dir("sfm") / "model_txt"
 
     @property
     def sfm_points(self) -> Path:

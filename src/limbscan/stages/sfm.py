@@ -2,7 +2,7 @@
 
 Reads the frames (01_frames), their masks (02_masks) and the marker-map camera
 poses (03_markers); writes to 04_sfm/ the undistorted PINHOLE images and masks
-COLMAP used, the database, the aligned model (``sparse/`` binary, ``sparse_txt/``,
+COLMAP used, the database, the aligned model (``model/`` binary, ``model_txt/``,
 ``points.ply``; marker frame, mm), ``cameras.png`` and ``report.json``.
 
 Mapping strategies, tried in turn until one registers enough frames and aligns
