@@ -96,7 +96,8 @@ def test_sfm_end_to_end_metric_accuracy(rendered: Path, tmp_path: Path) -> None:
     sfm_stage = next(s for s in STAGES if s.name == "sfm")
     stages = [Stage(name, _copier(rendered, name), (name,)) for name in
               ("frames", "masks", "markers")] + [sfm_stage]
-    cfg = config()
+    # the feature-only model: this scene's marker poses carry 0.3 mm of made-up noise
+    cfg = config(anchor_to_markers=False)
     outcomes = run_pipeline(scan, cfg, inspect_folder(scan.input_dir), stages=stages)
     assert [o.status for o in outcomes] == ["ran"] * 4
     done = read_done(scan, "sfm")
@@ -227,6 +228,16 @@ def test_a_frame_far_from_its_marker_pose_is_dropped_and_cross_checked(rendered:
     assert [a["strategy"] for a in rep["attempts"]] == ["incremental", "marker-poses"]
     assert rep["registered"] >= 19
     assert rep["alignment"]["residual_max_mm"] < 10.0
+    # the other frames are held at their marker-map poses; the wrong one is not
+    rec = pycolmap.Reconstruction(scan.sfm_model_dir)
+    poses = cs.load_marker_poses(scan.marker_cameras)
+    assert rep["anchor"]["frames_fixed"] >= 18
+    for img in rec.images.values():
+        if img.has_pose and img.name != bad:
+            assert np.linalg.norm(img.projection_center() - poses[img.name].centre) < 1e-3
+    if bad in {img.name for img in rec.images.values() if img.has_pose}:
+        bad_img = next(img for img in rec.images.values() if img.name == bad)
+        assert np.linalg.norm(bad_img.projection_center() - poses[bad].centre) > 30.0
 
 
 def test_missing_mask_and_unknown_init_frame_fail_before_work(rendered: Path,

@@ -52,6 +52,10 @@ class MarkerPose:
 
     R: np.ndarray
     t: np.ndarray
+    n_tags: int = 0
+    """Tags the marker stage saw in this frame."""
+    rms_px: float = 0.0
+    """The frame's corner reprojection RMS in the marker map (px)."""
 
     @property
     def centre(self) -> np.ndarray:
@@ -71,7 +75,7 @@ def load_marker_poses(path: Path) -> dict[str, MarkerPose]:
     for name, entry in frames.items():
         R = np.asarray(entry["R"], dtype=np.float64).reshape(3, 3)
         t = np.asarray(entry["t"], dtype=np.float64).reshape(3)
-        out[name] = MarkerPose(R, t)
+        out[name] = MarkerPose(R, t, int(entry.get("n_tags", 0)), float(entry.get("rms_px", 0.0)))
     return out
 
 
@@ -487,6 +491,48 @@ def refine_model(rec: pycolmap.Reconstruction, threads: int, loss_scale_px: floa
     ba.ceres.loss_function_scale = loss_scale_px
     ba.ceres.solver_options.num_threads = threads
     pycolmap.bundle_adjustment(rec, ba)
+
+
+def anchor_to_marker_poses(rec: pycolmap.Reconstruction, poses: dict[str, MarkerPose],
+                           names: set[str], threads: int, loss_scale_px: float = 1.0
+                           ) -> dict[str, Any]:
+    """Hold the registered frames called ``names`` at their marker-map poses and
+    bundle-adjust the points and the other frames' poses (Cauchy loss, intrinsics fixed).
+
+    ``rec`` must already be in the marker frame (mm). On the synthetic scans the marker
+    map's poses (tens of tags seen at once, the known tag size) are more accurate than
+    the feature-only bundle adjustment's, which lets low, grazing frames drift by
+    millimetres; the anchor also fixes the gauge, so no scale drift remains."""
+    cfg = pycolmap.BundleAdjustmentConfig()
+    fixed = 0
+    for image_id in rec.reg_image_ids():
+        image = rec.image(image_id)
+        cfg.add_image(image_id)
+        pose = poses.get(image.name)
+        if image.name in names and pose is not None:
+            frame = rec.frame(image.frame_id)
+            frame.rig_from_world = pycolmap.Rigid3d(pycolmap.Rotation3d(pose.R), pose.t.reshape(3, 1))
+            cfg.set_constant_rig_from_world_pose(image.frame_id)
+            fixed += 1
+    for camera_id in rec.cameras:
+        cfg.set_constant_cam_intrinsics(camera_id)
+    for point_id in rec.points3D:
+        cfg.add_variable_point(point_id)
+    ba = pycolmap.BundleAdjustmentOptions()
+    ba.refine_focal_length = False
+    ba.refine_principal_point = False
+    ba.refine_extra_params = False
+    ba.print_summary = False
+    ba.ceres.loss_function_type = pycolmap.LossFunctionType.CAUCHY
+    ba.ceres.loss_function_scale = loss_scale_px
+    ba.ceres.solver_options.num_threads = threads
+    summary = pycolmap.create_default_bundle_adjuster(ba, cfg, rec).solve()
+    residuals = centre_residuals(rec, poses)
+    values = list(residuals.values()) or [0.0]
+    return {"frames_fixed": fixed, "frames_free": int(rec.num_reg_images()) - fixed,
+            "centre_residual_median_mm": round(float(np.median(values)), 4),
+            "centre_residual_max_mm": round(float(np.max(values)), 4),
+            "usable": bool(summary.is_solution_usable())}
 
 
 def deregister_images(rec: pycolmap.Reconstruction, names: Sequence[str]) -> None:

@@ -155,6 +155,17 @@ class SfmConfig:
     look-alike matches, but on the ci synth scans it cost registered frames)."""
     max_pair_angle_deg: float = 60.0
     """poses matcher: only pair cameras whose viewing directions differ by less than this."""
+    anchor_to_markers: bool = True
+    """After mapping and alignment, hold every frame with a reliable marker-map pose at
+    that pose and bundle-adjust the points and the other frames (the marker map's poses
+    are the more accurate on the synthetic scans; off: the feature-only model)."""
+    anchor_min_tags: int = 1
+    """Frames whose marker pose rests on fewer tags are refined by features instead."""
+    anchor_max_rms_px: float = 1.0
+    """Frames whose marker-map reprojection RMS exceeds this are refined by features."""
+    anchor_max_disagreement_mm: float = 5.0
+    """Frames whose aligned SfM centre lies farther than this from their marker-map
+    centre (one of the two is wrong) are refined by features."""
     init_pair: tuple[str, ...] = ()
     """Two frame names to start the first mapping attempt from (empty: COLMAP chooses)."""
     seed: int = 0

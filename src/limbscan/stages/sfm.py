@@ -132,6 +132,21 @@ def reconstruct_sparse(scan: ScanFolder, config: PipelineConfig, scan_input: Sca
         (rec, alignment, chosen), attempts = _map_and_align(
             scan, cfg, threads, database, poses, ids, len(names), timings)
 
+    anchor: dict[str, Any] = {"frames_fixed": 0}
+    if cfg.anchor_to_markers:
+        t = time.perf_counter()
+        disagreement = cs.centre_residuals(rec, poses)
+        reliable = {n for n, p in poses.items()
+                    if p.n_tags >= cfg.anchor_min_tags and p.rms_px <= cfg.anchor_max_rms_px
+                    and disagreement.get(n, float("inf")) <= cfg.anchor_max_disagreement_mm}
+        anchor = cs.anchor_to_marker_poses(rec, poses, reliable, threads)
+        cs.drop_weak_images(rec)
+        timings["anchor_s"] = time.perf_counter() - t
+        log.info("sfm: %d frames held at their marker-map poses, %d refined by features; "
+                 "camera centres now within %.3f mm (median) / %.3f mm (max) of the marker map",
+                 anchor["frames_fixed"], anchor["frames_free"], anchor["centre_residual_median_mm"],
+                 anchor["centre_residual_max_mm"])
+
     registered = rec.num_reg_images()
     t = time.perf_counter()
     cs.write_model(rec, scan.sfm_model_dir, scan.sfm_model_txt_dir, scan.sfm_points)
@@ -155,6 +170,7 @@ def reconstruct_sparse(scan: ScanFolder, config: PipelineConfig, scan_input: Sca
         "pose_check": pose_check,
         **cs.model_stats(rec),
         "alignment": alignment.summary(),
+        "anchor": anchor,
         "camera": {"model": "PINHOLE", "width": pinhole.width, "height": pinhole.height,
                    "opencv": {"fx": pinhole.fx, "fy": pinhole.fy, "cx": pinhole.cx,
                               "cy": pinhole.cy},
