@@ -134,11 +134,12 @@ def bench_iou(folder: Path, stride: int, backends: list[str]) -> dict[str, Any]:
     model = OnnxSegmenter(model_path("u2netp")) if _have_model() else None
     priors = {}
     images = {}
+    mc = MasksConfig()
     for i, img in stream_frames(probe_video(si.video), select=idx):
         corners, _ = detect_markers(det, img)
         images[i] = img
         priors[i] = marker_prior(corners, si.camera.K, si.camera.dist, si.info.markers.size_mm,
-                                 MasksConfig().max_height_mm, MasksConfig().footprint_margin)
+                                 mc.max_height_mm, mc.footprint_margin, mc.base_thickness_mm)
     res: dict[str, Any] = {"scan": folder.name, "frames": len(idx),
                            "blurred_frames": len([i for i in idx if i in blurred])}
     for name in backends:
@@ -151,6 +152,8 @@ def bench_iou(folder: Path, stride: int, backends: list[str]) -> dict[str, Any]:
         for i in idx:
             m = segment_frame(images[i], cfg, priors[i], model if over["backend"] == "onnx" else None)
             gt = cv2.imread(str(gt_dir / f"frame_{i:06d}.png"), cv2.IMREAD_GRAYSCALE)
+            if gt is None:
+                raise SystemExit(f"cannot read {gt_dir / f'frame_{i:06d}.png'}")
             per[i] = mask_iou(m.mask, gt)
         dt = time.perf_counter() - t0
         sharp = [v for i, v in per.items() if i not in blurred]

@@ -13,9 +13,12 @@ from limbscan.cli import main
 from limbscan.config import MasksConfig
 from limbscan.errors import InputError, MissingToolError
 from limbscan.segmentation import (
+    MarkerPrior,
     OnnxSegmenter,
+    add_base_sides,
     aruco_detector,
     detect_markers,
+    drop_floating,
     marker_prior,
     mask_iou,
     model_path,
@@ -23,7 +26,15 @@ from limbscan.segmentation import (
     segment_frame,
 )
 from limbscan.stages.masks import export_masks_colmap, export_masks_openmvs, flag_outliers
-from limbscan.testscene import Scene, SceneRenderer, camera_yaml_text, orbit, scan_yaml_text, write_video
+from limbscan.testscene import (
+    Scene,
+    SceneRenderer,
+    camera_yaml_text,
+    look_at,
+    orbit,
+    scan_yaml_text,
+    write_video,
+)
 
 SCENE = Scene(width=640, height=480, focal=560.0)
 HAVE_U2NETP = (models_dir() / "u2netp.onnx").is_file()
@@ -118,6 +129,94 @@ def test_flag_outliers() -> None:
     assert flag_outliers(f, 0.5) == [False, False, False, True, False, False, False]
 
 
+# --------------------------------------------------------------------------- base sides, floating parts
+
+K_TOY = np.array([[600.0, 0.0, 320.0], [0.0, 600.0, 240.0], [0.0, 0.0, 1.0]])
+
+
+def _toy_prior(elevation_deg: float = 25.0) -> MarkerPrior:
+    """A prior with only the base frame: a camera 700 mm from the base centre."""
+    R, t = look_at(30.0, elevation_deg, 700.0, target=(0.0, 0.0, 0.0))
+    prior = MarkerPrior(0, np.zeros((0, 2), np.int32), foot_radius=400.0)
+    prior.plane = (K_TOY, t.astype(np.float64), R.astype(np.float64))  # base axes, camera frame
+    return prior
+
+
+def _fill_projected(img: np.ndarray, prior: MarkerPrior, pts: np.ndarray, value: float) -> None:
+    assert prior.plane is not None
+    K, origin, basis = prior.plane
+    cam = origin + pts @ basis.T
+    uv = cam @ K.T
+    uv = uv[:, :2] / uv[:, 2:]
+    hull = cv2.convexHull(uv.astype(np.float32)).reshape(-1, 2)
+    cv2.fillConvexPoly(img, np.round(hull).astype(np.int32), value)
+
+
+def _plate_scene(thickness: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Image of a 300 mm white plate ``thickness`` thick (dark sides) on a green textured
+    ground; masks of its top and of the whole plate."""
+    prior = _toy_prior()
+    rng = np.random.default_rng(0)
+    noise = cv2.GaussianBlur(rng.random((480, 640)).astype(np.float32), (0, 0), 3.0)
+    img = np.clip(np.stack([60 + 80 * noise, 120 + 90 * noise, 70 + 60 * noise], -1), 0, 255
+                  ).astype(np.uint8)
+    sq = np.array([[-150, -150], [150, -150], [150, 150], [-150, 150]], np.float64)
+    top = np.column_stack([sq, np.zeros(4)])
+    low = np.column_stack([sq, np.full(4, -thickness)])
+    whole = np.zeros((480, 640), np.uint8)
+    _fill_projected(whole, prior, np.concatenate([top, low]), 255)
+    top_mask = np.zeros((480, 640), np.uint8)
+    _fill_projected(top_mask, prior, top, 255)
+    img[whole > 0] = (60, 60, 60)
+    img[top_mask > 0] = (225, 225, 225)
+    return img, top_mask, whole
+
+
+def test_base_sides_added_only_where_missing() -> None:
+    prior = _toy_prior()
+    img, top, whole = _plate_scene(12.0)
+    assert mask_iou(top, whole) < 0.95  # the side faces matter
+    added = add_base_sides(img, top, prior, 12.0, (0, 0), None)
+    assert mask_iou(added, whole) > 0.98
+    # A mask that already holds the side faces: the ground below them is not added.
+    again = add_base_sides(img, whole, prior, 12.0, (0, 0), None)
+    assert np.count_nonzero((again > 0) & (whole == 0)) < 0.005 * np.count_nonzero(whole)
+    # A sheet on the floor (no side faces): nothing is added.
+    sheet, top0, _ = _plate_scene(0.0)
+    flat = add_base_sides(sheet, top0, prior, 12.0, (0, 0), None)
+    assert np.count_nonzero((flat > 0) & (top0 == 0)) < 0.005 * np.count_nonzero(top0)
+
+
+def test_drop_floating_removes_background_beside_the_limb() -> None:
+    prior = _toy_prior(15.0)
+    limb = np.zeros((480, 640), np.uint8)
+    a = np.linspace(0, 2 * np.pi, 32, endpoint=False)
+    ring = np.column_stack([60 * np.cos(a), 60 * np.sin(a)])
+    _fill_projected(limb, prior, np.concatenate([np.column_stack([ring, np.zeros(32)]),
+                                                 np.column_stack([ring, np.full(32, 150.0)])]),
+                    255)
+    # A box 1.5 m behind the base, on the ground 12 mm below it, seen behind the limb.
+    assert prior.plane is not None
+    C = -prior.plane[2].T @ prior.plane[1]  # camera centre, base frame
+    back = -C[:2] / np.linalg.norm(C[:2]) * 1500.0
+    side = np.array([-back[1], back[0]]) / 1500.0
+    box = np.array([[*(back + s * side + b * back / 15.0), z] for s in (-600.0, 600.0)
+                    for z in (-12.0, 900.0) for b in (0.0, 1.0)])
+    blob = np.zeros((480, 640), np.uint8)
+    _fill_projected(blob, prior, box, 255)
+    blob[limb > 0] = 0
+    xs = np.nonzero(limb)[1]
+    beside = blob.copy()
+    beside[:, xs.min() - 2:xs.max() + 3] = 0  # the box left and right of the limb
+    assert np.count_nonzero(beside) > 2000
+    mask = cv2.bitwise_or(limb, blob)
+    out = drop_floating(mask, prior, (0, 0), 12.0, 16)
+    assert np.count_nonzero((out > 0) & (limb > 0)) >= 0.99 * np.count_nonzero(limb)
+    assert np.count_nonzero((out > 0) & (beside > 0)) < 0.05 * np.count_nonzero(beside)
+    # The limb alone is left as it is.
+    assert np.array_equal(drop_floating(limb, prior, (0, 0), 12.0, 16), limb)
+
+
 # --------------------------------------------------------------------------- test scene
 
 
@@ -141,6 +240,16 @@ def test_marker_prior_bounds_the_object(views: list[tuple[np.ndarray, np.ndarray
     col = np.zeros(gt.shape, np.uint8)
     cv2.fillPoly(col, [prior.column.reshape(-1, 1, 2)], 255)
     assert np.count_nonzero((col > 0) & (gt > 0)) / np.count_nonzero(col) > 0.95
+    bounds = np.zeros(gt.shape, np.uint8)
+    for poly in prior.bounds:
+        cv2.fillPoly(bounds, [poly.reshape(-1, 1, 2)], 255)
+    assert np.count_nonzero((gt > 0) & (bounds > 0)) / np.count_nonzero(gt) > 0.99
+    assert np.count_nonzero(bounds) < np.count_nonzero(roi)  # tighter than the prism
+    # A false detection off the marker ring (here in the image corner) is left out.
+    fake = np.array([[4.0, 4.0], [24.0, 4.0], [24.0, 24.0], [4.0, 24.0]])
+    prior2 = marker_prior([fake, *corners], SCENE.K, np.zeros(5), SCENE.marker_mm, 600.0, 1.0)
+    assert prior2 is not None and prior2.roi is not None
+    assert prior2.n_markers == len(corners) and prior2.base.min() > 30
 
 
 @pytest.mark.parametrize("backend", ["grabcut", pytest.param("onnx", marks=needs_u2netp)])
@@ -152,7 +261,7 @@ def test_test_scene_iou(views: list[tuple[np.ndarray, np.ndarray]], backend: str
     for img, gt in views[:3]:
         corners, _ = detect_markers(det, img)
         prior = marker_prior(corners, SCENE.K, np.zeros(5), SCENE.marker_mm, cfg.max_height_mm,
-                             cfg.footprint_margin)
+                             cfg.footprint_margin, cfg.base_thickness_mm)
         res = segment_frame(img, cfg, prior, model)
         assert res.mask.shape == gt.shape and set(np.unique(res.mask)) <= {0, 255}
         ious.append(mask_iou(res.mask, gt))
@@ -218,6 +327,7 @@ def test_stage_grabcut_end_to_end(frames_done: tuple[Path, Path], tmp_path: Path
     for rec in report["per_frame"]:
         i = int(rec["frame"][6:12])
         mask = cv2.imread(str(work / "02_masks" / "masks" / rec["frame"]), cv2.IMREAD_GRAYSCALE)
+        assert mask is not None
         assert mask_iou(mask, views[i // 4][1]) >= 0.93, rec
         assert rec["markers"] >= 4 and 0.05 < rec["foreground_fraction"] < 0.6
 
@@ -227,7 +337,7 @@ def test_stage_grabcut_end_to_end(frames_done: tuple[Path, Path], tmp_path: Path
 
 @pytest.mark.slow
 @needs_u2netp
-def test_synth_ci_scan_iou(synth_scan) -> None:  # type: ignore[no-untyped-def]
+def test_synth_ci_scan_iou(synth_scan) -> None:
     """Masks of the real `limbscan synth` ci scan against its ground-truth object masks."""
     from limbscan.inputs import inspect_folder
     from limbscan.video import probe_video, stream_frames
@@ -246,8 +356,9 @@ def test_synth_ci_scan_iou(synth_scan) -> None:  # type: ignore[no-untyped-def]
     ious = []
     for i, img in stream_frames(probe_video(si.video), select=idx):
         gt = cv2.imread(str(gt_dir / f"frame_{i:06d}.png"), cv2.IMREAD_GRAYSCALE)
+        assert gt is not None
         corners, _ = detect_markers(det, img)
         prior = marker_prior(corners, si.camera.K, si.camera.dist, si.info.markers.size_mm,
-                             cfg.max_height_mm, cfg.footprint_margin)
+                             cfg.max_height_mm, cfg.footprint_margin, cfg.base_thickness_mm)
         ious.append(mask_iou(segment_frame(img, cfg, prior, model).mask, gt))
     assert np.mean(ious) >= 0.97 and np.min(ious) >= 0.95, ious

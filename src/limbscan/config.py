@@ -79,6 +79,12 @@ class MasksConfig:
     """GrabCut runs on the crop scaled so its longer side is at most this (px)."""
     grabcut_iterations: int = 5
     """GrabCut iterations."""
+    base_thickness_mm: float = 12.0
+    """Thickness of the marker base under the marker plane: the mask is swept down the base
+    normal by this much, so that the base's side faces are object (0: markers on a sheet)."""
+    drop_floating: bool = True
+    """Remove mask parts whose lower edge, with background under it, meets the ground
+    outside the prism's foot (background objects joined to the limb in the image)."""
     outlier_ratio: float = 0.5
     """A mask whose foreground fraction differs from its neighbours' median by more than
     this fraction is flagged in the report."""

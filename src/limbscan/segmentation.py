@@ -135,6 +135,24 @@ class MarkerPrior:
     """Convex outline of the prism over the (widened) base up to max_height_mm."""
     column: np.ndarray | None = None
     """Outline of a thin column above the base centre (probably the limb)."""
+    bounds: list[np.ndarray] = field(default_factory=list)
+    """Convex outlines whose union bounds the object tighter than ``roi``: the base slab
+    (the prism's foot, about the marker plane) and the limb's cylinder (within the
+    outermost marker ring, up to max_height_mm)."""
+    foot_radius: float = 0.0
+    """Radius (mm) of the prism's foot around the base centre."""
+    plane: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
+    """``(K, origin, basis)``: the base frame in the camera frame (mm), origin at the base
+    centre, basis columns u, v (in the plane) and up (toward the camera side)."""
+
+    def plane_homography(self, z_mm: float) -> np.ndarray | None:
+        """Homography from base-frame ``(u, v)`` (mm) at height ``z_mm`` to pixels (pinhole,
+        the lens distortion left out)."""
+        if self.plane is None:
+            return None
+        K, origin, basis = self.plane
+        return np.asarray(K @ np.column_stack([basis[:, 0], basis[:, 1],
+                                               origin + z_mm * basis[:, 2]]))
 
 
 def aruco_detector(dictionary: str) -> cv2.aruco.ArucoDetector:
@@ -157,8 +175,32 @@ def detect_markers(detector: cv2.aruco.ArucoDetector, image_bgr: np.ndarray
 
 
 def marker_prior(corners: list[np.ndarray], K: np.ndarray, dist: np.ndarray, size_mm: float,
-                 max_height_mm: float, margin: float) -> MarkerPrior | None:
-    """The base outline, the object's prism and a seed column from a frame's markers."""
+                 max_height_mm: float, margin: float, base_thickness_mm: float = 0.0,
+                 retries: int = 2) -> MarkerPrior | None:
+    """The base outline, the object's prism, its tighter bounds and a seed column from a
+    frame's markers (``base_thickness_mm``: depth of the base under the marker plane).
+
+    When no plane or no ring fits, a false detection (e.g. on the background) may be to
+    blame: up to ``retries`` times, each of the three markers farthest from the others is
+    left out in turn, and the first prior with a fitted plane and ring is returned."""
+    prior = _marker_prior(corners, K, dist, size_mm, max_height_mm, margin, base_thickness_mm)
+    if prior is None or prior.plane is not None or retries <= 0 or len(corners) <= 4:
+        return prior
+    centres = np.array([c.mean(axis=0) for c in corners])
+    far = np.argsort(-np.linalg.norm(centres - np.median(centres, axis=0), axis=1))
+    for k in far[:3]:
+        rest = [c for i, c in enumerate(corners) if i != k]
+        other = marker_prior(rest, K, dist, size_mm, max_height_mm, margin, base_thickness_mm,
+                             retries - 1)
+        if other is not None and other.plane is not None:
+            log.debug("marker %d of %d is off the rings: left out", k, len(corners))
+            return other
+    return prior
+
+
+def _marker_prior(corners: list[np.ndarray], K: np.ndarray, dist: np.ndarray, size_mm: float,
+                  max_height_mm: float, margin: float, base_thickness_mm: float
+                  ) -> MarkerPrior | None:
     if not corners:
         return None
     pts = np.concatenate(corners)
@@ -191,6 +233,7 @@ def marker_prior(corners: list[np.ndarray], K: np.ndarray, dist: np.ndarray, siz
     rays = np.column_stack([und, np.ones(len(und))])
     plane = fit_marker_plane(rays, n, float(p0 @ n), size_mm)
     if plane is None:
+        log.debug("marker plane fit failed (%d markers)", len(corners))
         return prior
     n, dist_plane = plane
     P = rays * (dist_plane / (rays @ n))[:, None]
@@ -203,11 +246,14 @@ def marker_prior(corners: list[np.ndarray], K: np.ndarray, dist: np.ndarray, siz
     # on, found even from the part of the rings a view shows.
     c2 = ring_centre(q_centres)
     if c2 is None:
+        log.debug("no ring centre from %d markers", len(corners))
         return prior
     centre = origin + basis[:, :2] @ c2
+    prior.plane = (np.asarray(K, np.float64), centre, basis)
     d_corners = np.linalg.norm(q - c2, axis=1)
     d_centres = np.linalg.norm(q_centres - c2, axis=1)
     r_foot = (1.0 + margin) * float(d_corners.max())
+    prior.foot_radius = r_foot
     angles = np.linspace(0, 2 * np.pi, 24, endpoint=False)
     ring = np.column_stack([np.cos(angles), np.sin(angles)]) @ basis[:, :2].T
     foot = centre + r_foot * ring
@@ -222,6 +268,19 @@ def marker_prior(corners: list[np.ndarray], K: np.ndarray, dist: np.ndarray, siz
     img_prism = _project(prism, K, dist)
     prior.roi = np.round(cv2.convexHull(img_prism.astype(np.float32)).reshape(-1, 2)).astype(
         np.int32)
+    # Tighter: the object is the limb, standing within the outermost marker ring, and the
+    # base (a slab about the marker plane, as wide as the prism's foot).
+    r_limb = float(d_corners.max())
+    z_lo, z_hi = -(base_thickness_mm + 10.0), 10.0
+    hulls = []
+    for r, za, zb in ((r_foot, z_lo, z_hi), (r_limb, 0.0, max_height_mm)):
+        a, b = centre + r * ring + up * za, centre + r * ring + up * zb
+        pr = np.concatenate([a, b])
+        if not np.all(pr[:, 2] > 1.0):
+            pr = _clip_front(a, b)
+        hulls.append(np.round(cv2.convexHull(_project(pr, K, dist).astype(np.float32))
+                              .reshape(-1, 2)).astype(np.int32))
+    prior.bounds = hulls
     if np.all(column[:, 2] > 1.0):
         col = _project(column, K, dist)
         prior.column = np.round(cv2.convexHull(col.astype(np.float32)).reshape(-1, 2)).astype(
@@ -396,6 +455,147 @@ def crop_box(shape: tuple[int, int], roi: np.ndarray | None, pad: float = 0.05
     return bx0, by0, bx1, by1
 
 
+def sweep(mask: np.ndarray, prior: MarkerPrior, dz_mm: float,
+          shift: tuple[int, int] = (0, 0)) -> np.ndarray:
+    """The mask swept along the base normal by ``dz_mm`` (negative: down), taking its pixels
+    as points of the marker plane, in a crop whose top-left corner is at ``shift``."""
+    h0 = prior.plane_homography(0.0)
+    if h0 is None or dz_mm == 0 or not np.any(mask):
+        return mask
+    S = np.array([[1.0, 0.0, shift[0]], [0.0, 1.0, shift[1]], [0.0, 0.0, 1.0]])
+    S_inv = np.linalg.inv(S)
+    to_plane = np.linalg.inv(h0) @ S
+
+    def moved(z: float) -> np.ndarray:
+        hz = prior.plane_homography(z)
+        assert hz is not None
+        return np.asarray(S_inv @ hz @ to_plane)
+
+    ys, xs = np.nonzero(mask)
+    probe = np.array([[xs.min(), ys.min()], [xs.max(), ys.min()], [xs.max(), ys.max()],
+                      [xs.min(), ys.max()]], np.float64).reshape(-1, 1, 2)
+    shift_px = cv2.perspectiveTransform(probe, moved(dz_mm)) - probe
+    steps = int(np.clip(np.ceil(np.abs(shift_px).max() / 1.5), 1, 64))
+    out = mask.copy()
+    h, w = mask.shape
+    for k in range(1, steps + 1):
+        out = cv2.bitwise_or(out, cv2.warpPerspective(mask, moved(dz_mm * k / steps), (w, h),
+                                                      flags=cv2.INTER_NEAREST))
+    return out
+
+
+def drop_floating(mask: np.ndarray, prior: MarkerPrior, shift: tuple[int, int],
+                  ground_mm: float, min_gap: int) -> np.ndarray:
+    """Remove what does not stand on the base: the object rests on the base, so below any
+    of its pixels (toward the vertical vanishing point) lies more object or the base. A
+    lower edge of the mask with at least ``min_gap`` px of background below it whose ray
+    meets the ground (``ground_mm`` under the marker plane) outside the prism's foot, or
+    not at all, is a background object seen beside or behind the limb: the run of mask
+    pixels above that edge is removed."""
+    if prior.plane is None or prior.foot_radius <= 0 or not np.any(mask):
+        return mask
+    K, centre, basis = prior.plane
+    h, w = mask.shape
+    edge = (mask > 0) & (cv2.erode(mask, np.ones((3, 3), np.uint8)) == 0)
+    ys, xs = np.nonzero(edge)
+    px = np.column_stack([xs + shift[0], ys + shift[1]]).astype(np.float64)
+    vp = K @ -basis[:, 2]  # vanishing point of the downward vertical
+    if abs(vp[2]) > 1e-9 * np.linalg.norm(vp):
+        d = (vp[:2] / vp[2] - px) * np.sign(vp[2])
+    else:
+        d = np.tile(vp[:2], (len(px), 1))
+    d /= np.maximum(np.linalg.norm(d, axis=1, keepdims=True), 1e-9)
+    # The gap is looked for in the mask grown by 2 px, so that the outline of a side of
+    # the limb (which runs along the vertical) is no lower edge.
+    grown = cv2.dilate(mask, np.ones((5, 5), np.uint8))
+    t = np.arange(4, min_gap + 4, dtype=np.float64)
+    below = px[:, None, :] + t[None, :, None] * d[:, None, :] - np.asarray(shift, np.float64)
+    bx, by = np.round(below[..., 0]).astype(int), np.round(below[..., 1]).astype(int)
+    inside = (bx >= 0) & (bx < w) & (by >= 0) & (by < h)
+    hit = np.zeros(bx.shape, bool)
+    hit[inside] = grown[by[inside], bx[inside]] > 0
+    gap = ~np.any(hit, axis=1)
+    if not np.any(gap):
+        return mask
+    # The rays of the edge pixels with a gap below: where do they meet the ground?
+    rays = np.linalg.solve(K, np.column_stack([px[gap], np.ones(int(gap.sum()))]).T).T
+    up = basis[:, 2]
+    ground = centre - ground_mm * up
+    denom = rays @ up
+    with np.errstate(divide="ignore", invalid="ignore"):
+        s = (ground @ up) / denom
+    P = rays * s[:, None]
+    r = np.linalg.norm((P - ground) @ basis[:, :2], axis=1)
+    far = ~np.isfinite(s) | (s <= 0) | ~np.isfinite(r) | (r > prior.foot_radius)
+    if not np.any(far):
+        return mask
+    idx = np.flatnonzero(gap)[far]
+    length = int(np.hypot(h, w))
+    t_up = np.arange(0, length, dtype=np.float64)
+    col = px[idx][:, None, :] - t_up[None, :, None] * d[idx][:, None, :] - np.asarray(
+        shift, np.float64)
+    cx, cy = np.round(col[..., 0]).astype(int), np.round(col[..., 1]).astype(int)
+    ok = (cx >= 0) & (cx < w) & (cy >= 0) & (cy < h)
+    on = np.zeros(cx.shape, bool)
+    on[ok] = mask[cy[ok], cx[ok]] > 0
+    run = np.cumprod(on, axis=1).astype(bool)
+    out = mask.copy()
+    out[cy[run], cx[run]] = 0
+    log.debug("floating: %d edge pixels, %d px removed", len(idx),
+              int(np.count_nonzero(mask)) - int(np.count_nonzero(out)))
+    return out
+
+
+def add_base_sides(image: np.ndarray, mask: np.ndarray, prior: MarkerPrior, depth_mm: float,
+                   shift: tuple[int, int], paper: np.ndarray | None,
+                   min_contrast: float = 12.0) -> np.ndarray:
+    """Add the base's side faces under the mask's outline, ``depth_mm`` deep.
+
+    Each connected part of the band that sweeping the mask down adds is taken when
+
+    * the strip of the mask just above it is the base's white top (its median grey at
+      least 0.8 of the paper's, the bright grey of the marker outline ``paper``): where
+      the mask already holds the side faces, that strip is the dark side face and the
+      band is ground;
+    * and the band does not look like what lies beyond it, one more band down (median
+      colours at least ``min_contrast`` apart in CIELAB; not tested where nothing lies
+      beyond, out of the crop): for a base with no side faces seen (a sheet on the
+      floor) the band is floor, as is what lies beyond."""
+    swept = sweep(mask, prior, -depth_mm, shift)
+    band = (swept > 0) & (mask == 0)
+    if np.count_nonzero(band) < 16:
+        return mask
+    gray = cv2.cvtColor(image, cv2.COLOR_BGR2GRAY) if image.ndim == 3 else image
+    lab = cv2.cvtColor(image, cv2.COLOR_BGR2LAB).astype(np.float32) if image.ndim == 3 else \
+        gray[..., None].astype(np.float32)
+    if paper is not None and np.any(paper):
+        level = float(np.percentile(gray[paper > 0], 75))
+    else:
+        level = float(np.percentile(gray[mask > 0], 75))
+    n, comp = cv2.connectedComponents(band.astype(np.uint8), connectivity=8)
+    out = mask.copy()
+    for k in range(1, n):
+        sel = comp == k
+        if np.count_nonzero(sel) < 8:
+            continue
+        sel_u8 = sel.astype(np.uint8) * 255
+        above = (sweep(sel_u8, prior, depth_mm, shift) > 0) & (mask > 0)
+        beyond = (sweep(sel_u8, prior, -depth_mm, shift) > 0) & (swept == 0)
+        if not np.any(above):
+            continue
+        med = float(np.median(gray[above]))
+        if np.count_nonzero(beyond) >= 8:
+            contrast = float(np.linalg.norm(np.median(lab[sel], axis=0)
+                                            - np.median(lab[beyond], axis=0)))
+        else:  # the band runs out of the crop: nothing to compare it with
+            contrast = float("inf")
+        log.debug("base side part %d: %d px, strip above %.0f (paper %.0f), contrast %.1f", k,
+                  np.count_nonzero(sel), med, level, contrast)
+        if med >= 0.8 * level and contrast >= min_contrast:
+            out[sel] = 255
+    return out
+
+
 @dataclass
 class FrameMask:
     mask: np.ndarray
@@ -473,8 +673,15 @@ def segment_frame(image: np.ndarray, cfg: MasksConfig, prior: MarkerPrior | None
     crop = image[y0:y1, x0:x1]
     ch, cw = crop.shape[:2]
     shift = np.array([x0, y0], np.int32)
-    roi_c = _polygon_mask((ch, cw), roi - shift) if roi is not None else np.full((ch, cw), 255,
-                                                                                  np.uint8)
+    roi_c: np.ndarray
+    if prior is not None and prior.bounds:
+        roi_c = np.zeros((ch, cw), np.uint8)
+        for poly in prior.bounds:
+            roi_c = cv2.bitwise_or(roi_c, _polygon_mask((ch, cw), poly - shift))
+    elif roi is not None:
+        roi_c = _polygon_mask((ch, cw), roi - shift)
+    else:
+        roi_c = np.full((ch, cw), 255, np.uint8)
     base_c = _polygon_mask((ch, cw), base - shift) if base is not None else None
     quads_c = np.zeros((ch, cw), np.uint8)
     if prior is not None:
@@ -520,8 +727,33 @@ def segment_frame(image: np.ndarray, cfg: MasksConfig, prior: MarkerPrior | None
         m = grabcut_mask(crop, init, cfg.grabcut_size, cfg.grabcut_iterations)
         m = cv2.bitwise_and(m, roi_c)
     m = keep_on_base(m, seed_c)
+    if prior is not None and cfg.drop_floating:
+        gap = max(4, int(0.03 * float(np.hypot(ch, cw))))
+        kept = keep_on_base(drop_floating(m, prior, (x0, y0), cfg.base_thickness_mm, gap), seed_c)
+        dropped = (m > 0) & (kept == 0)
+        if np.count_nonzero(dropped) > 0.001 * ch * cw:
+            # What was dropped is a background object: with its colours as background,
+            # GrabCut may remove the rest of it (e.g. where it shows above the limb's top).
+            init = np.full((ch, cw), cv2.GC_BGD, np.uint8)
+            init[kept > 0] = cv2.GC_PR_FGD
+            if base_c is not None:
+                init[base_c > 0] = cv2.GC_FGD
+            if prior is not None and prior.column is not None:
+                init[(_polygon_mask((ch, cw), prior.column - shift) > 0) & (kept > 0)] = \
+                    cv2.GC_FGD
+            cut = keep_on_base(cv2.bitwise_and(
+                kept, grabcut_mask(crop, init, cfg.grabcut_size, cfg.grabcut_iterations)), seed_c)
+            # A cut that takes a large part of the object is taking the limb: refused.
+            log.debug("cut after dropping %d px: %d of %d px removed", np.count_nonzero(dropped),
+                      np.count_nonzero(kept) - np.count_nonzero(cut), np.count_nonzero(kept))
+            if np.count_nonzero(kept) - np.count_nonzero(cut) <= 0.25 * np.count_nonzero(kept):
+                kept = cut
+        m = kept
     if base_c is not None:
         m = cv2.bitwise_or(m, base_c)
+    if prior is not None and cfg.base_thickness_mm > 0:
+        paper = cv2.bitwise_and(base_c, cv2.bitwise_not(quads_c)) if base_c is not None else None
+        m = add_base_sides(crop, m, prior, cfg.base_thickness_mm, (x0, y0), paper)
     m = fill_holes(m)
     full = np.zeros((h, w), np.uint8)
     full[y0:y1, x0:x1] = m

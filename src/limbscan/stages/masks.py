@@ -178,7 +178,7 @@ def segment(scan: ScanFolder, config: PipelineConfig, scan_input: ScanInput) -> 
         if detector is not None:
             corners, _ = detect_markers(detector, image)
             prior = marker_prior(corners, cam.K, cam.dist, scan_input.info.markers.size_mm,
-                                 cfg.max_height_mm, cfg.footprint_margin)
+                                 cfg.max_height_mm, cfg.footprint_margin, cfg.base_thickness_mm)
         result = segment_frame(image, cfg, prior, model)
         write_image(scan.mask_path(frame), result.mask)
         masks.append(result.mask)
