@@ -142,6 +142,42 @@ def test_builtin_reconstructs_scene_accurately(views: list[View]) -> None:
     assert set(rep["times_s"]) >= {"hull_s", "depth_s", "filter_s", "fusion_s", "mesh_s", "total_s"}
 
 
+def test_ray_normal_cos_of_planes() -> None:
+    from limbscan.dense.stereo import ray_normal_cos
+
+    K = np.array([[200.0, 0, 64], [0, 200.0, 48], [0, 0, 1]])
+    h, w = 96, 128
+    flat = np.full((h, w), 500.0, np.float32)
+    cos = ray_normal_cos(flat, K, 2)
+    # A plane z = 500 seen head-on: cos = the ray's angle to the optical axis (~1 at the centre).
+    assert abs(cos[48, 64] - 1.0) < 1e-3 and cos[0, 0] == 0.0
+    # Plane tilted 60 degrees about the y axis: z = 500 + tan(60) * x.
+    u = (np.arange(w) - 64.0) / 200.0
+    z = 500.0 / (1.0 - np.tan(np.radians(60.0)) * u)
+    tilted = np.broadcast_to(z[None, :], (h, w)).astype(np.float32).copy()
+    assert abs(ray_normal_cos(tilted, K, 2)[48, 64] - 0.5) < 0.01
+    holed = flat.copy()
+    holed[48, 66] = 0.0  # a missing neighbour leaves no normal
+    assert ray_normal_cos(holed, K, 2)[48, 64] == 0.0
+
+
+def test_spread_fills_and_smooths() -> None:
+    from limbscan.dense.fusion import spread
+
+    g = np.stack(np.meshgrid(*[np.arange(6, dtype=np.float32)] * 3, indexing="ij")).reshape(3, -1)
+    tsdf = (g[2] - 2.5).astype(np.float32)  # a plane at z = 2.5 voxels
+    weight = np.ones_like(tsdf)
+    hole = int(np.flatnonzero((g[0] == 3) & (g[1] == 3) & (g[2] == 4))[0])
+    tsdf[hole], weight[hole] = 0.0, 0.0
+    t, w = spread(g, 1.0, tsdf, weight, 1, fill_only=True)
+    assert w[hole] > 0 and abs(t[hole] - 1.5) < 1e-5
+    keep = weight > 0
+    assert np.array_equal(t[keep], tsdf[keep])
+    t2, _ = spread(g, 1.0, tsdf, weight, 1, fill_only=False)
+    inner = (g[0] == 2) & (g[1] == 2) & (g[2] == 2)
+    assert abs(t2[inner][0] - (-0.5)) < 1e-5  # a plane stays where it is
+
+
 def test_builtin_rejects_bad_views(views: list[View]) -> None:
     with pytest.raises(StageError) as err:
         reconstruct(views[:2])

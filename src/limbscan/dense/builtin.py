@@ -29,9 +29,17 @@ from limbscan.dense.fusion import (
     integrate,
     largest_component,
     make_band,
+    spread,
 )
 from limbscan.dense.stereo import DepthMap, StereoParams, compute_depth
-from limbscan.dense.views import FloatArray, View, neighbours_by_angle, select_pairs, select_references
+from limbscan.dense.views import (
+    FloatArray,
+    StereoPair,
+    View,
+    neighbours_by_angle,
+    select_pairs,
+    select_references,
+)
 from limbscan.errors import StageError
 from limbscan.logs import progress
 
@@ -49,6 +57,15 @@ class BuiltinParams:
     voxel_mm: float = 1.0
     trunc_voxels: float = 4.0
     free_space_weight: float = 0.3
+    cos_power: float = 1.0
+    """Fusion weight of a depth: ``cos(ray, normal) ** cos_power`` (0: all weigh 1)."""
+    spread_voxels: int = 2
+    """Radius (voxels) of the weighted box filter of the fused distances (0: none)."""
+    spread_fill_only: bool = False
+    """The box filter only fills voxels that no depth map observed (False: smooths all)."""
+    full_support: int = 0
+    """Fusion weight of a depth confirmed by k neighbouring maps: ``min(k, full_support) /
+    full_support`` (0: all weigh 1)."""
     band_in_mm: float = 12.0
     silhouette_margin_px: float = 1.0
     z_min_mm: float = -2.0
@@ -95,9 +112,32 @@ def _check_views(views: list[View]) -> None:
                          "check the masks stage (02_masks/contact_sheet.jpg)")
 
 
+@dataclass
+class DepthStage:
+    """The views, silhouettes and raw depth maps: everything before the consistency filter."""
+
+    views: list[View]
+    usable: list[View]
+    carve: list[View]
+    sil_obj: Silhouettes
+    box0: Box
+    target0: FloatArray
+    target: FloatArray
+    refs: list[int]
+    pairs: list[StereoPair]
+    depths: list[DepthMap]
+    times: dict[str, float]
+    t0: float
+
+
 def reconstruct(views: list[View], params: BuiltinParams | None = None) -> DenseResult:
     """Dense surface of the masked object seen by ``views`` (mm, the views' world frame)."""
     p = params or BuiltinParams()
+    return fuse_depths(compute_depths(views, p), p)
+
+
+def compute_depths(views: list[View], p: BuiltinParams) -> DepthStage:
+    """Silhouette hull, reference views, stereo partners and their raw depth maps."""
     _check_views(views)
     times: dict[str, float] = {}
     t0 = time.perf_counter()
@@ -147,6 +187,14 @@ def reconstruct(views: list[View], params: BuiltinParams | None = None) -> Dense
         if dm is not None:
             depths.append(dm)
     times["depth_s"] = time.perf_counter() - t1
+    return DepthStage(views, usable, carve, sil_obj, box0, target0, target, refs, pairs, depths, times, t0)
+
+
+def fuse_depths(st: DepthStage, p: BuiltinParams) -> DenseResult:
+    """Consistency filter, limb silhouettes, fusion and marching cubes of a :class:`DepthStage`."""
+    views, usable, carve, sil_obj = st.views, st.usable, st.carve, st.sil_obj
+    target, refs, pairs, t0 = st.target, st.refs, st.pairs, st.t0
+    depths, times = list(st.depths), dict(st.times)
     raw_count = int(sum(int(d.valid.sum()) for d in depths))
 
     # ---- geometric consistency
@@ -198,7 +246,9 @@ def reconstruct(views: list[View], params: BuiltinParams | None = None) -> Dense
     t4 = time.perf_counter()
     trunc = p.trunc_voxels * p.voxel_mm
     act = np.ascontiguousarray(band.points[:, band.active])
-    tsdf, weight = integrate(act, depths, trunc, p.free_space_weight)
+    tsdf, weight = integrate(act, depths, trunc, p.free_space_weight, p.cos_power,
+                              p.full_support)
+    tsdf, weight = spread(act, p.voxel_mm, tsdf, weight, p.spread_voxels, p.spread_fill_only)
     hull_d = sil.distance(act, cutoff=trunc)
     box_d = box.distance(act)
     fused = np.where(weight > 0, tsdf, np.minimum(hull_d, trunc)).astype(np.float32)
@@ -236,7 +286,7 @@ def reconstruct(views: list[View], params: BuiltinParams | None = None) -> Dense
         "backend": "builtin",
         "views_in": len(views),
         "views_with_mask": len(usable),
-        "carve_views": len(carve_idx),
+        "carve_views": len(carve),
         "reference_views": [usable[i].name for i in refs],
         "pairs": [[usable[q.ref].name, usable[q.src].name, round(q.angle_deg, 1)] for q in pairs],
         "depth_maps": len(depths),

@@ -32,6 +32,9 @@ class DepthMap:
     """The rectified reference image (grey), for colours and previews."""
     support: NDArray[np.uint8] | None = None
     """Per pixel, how many neighbouring depth maps confirm the depth (after filtering)."""
+    cos: NDArray[np.float32] | None = None
+    """Per pixel, |cos| of the angle between the viewing ray and the surface normal
+    (estimated from the depth map); the fusion weighs each depth by it."""
 
     @property
     def size(self) -> tuple[int, int]:
@@ -74,6 +77,8 @@ class StereoParams:
     speckle_window: int = 60
     speckle_range: int = 2
     mask_erode_px: int = 2
+    """The object mask is eroded by this many pixels: block matching pulls the background's
+    texture into depths on the limb's outline."""
     ncc_refine: bool = True
     ncc_window: int = 7
     min_ncc: float = 0.5
@@ -83,6 +88,14 @@ class StereoParams:
     """Depths within this many pixels of a depth jump (e.g. limb over base) are dropped:
     block matching smears the nearer surface across the jump ("foreground fattening")."""
     jump_mm: float = 8.0
+    edge_far_px: int = 2
+    """Depths within this many pixels of a nearer surface (the far side of a depth jump)
+    are dropped too: a point on the near surface's rim projects onto them by rounding
+    and would read free space through the limb."""
+    min_cos: float = 0.0
+    """Depths seen at a grazing angle (|cos| of the ray-normal angle below this) are dropped."""
+    normal_px: int = 2
+    """Half-width (px) of the central differences that estimate the depth map's normals."""
 
 
 def _sgbm(params: StereoParams, min_disp: int, num_disp: int) -> cv2.StereoSGBM:
@@ -147,6 +160,47 @@ def drop_depth_edges(depth: NDArray[np.float32], radius: int, jump_mm: float) ->
     depth[jump] = 0.0
 
 
+def drop_far_edges(depth: NDArray[np.float32], radius: int, jump_mm: float) -> None:
+    """Zero (in place) far-side depths within ``radius`` pixels of a nearer surface."""
+    k = np.ones((2 * radius + 1, 2 * radius + 1), np.uint8)
+    valid = depth > 0
+    near = np.where(valid, depth, np.float32(np.inf)).astype(np.float32)
+    lo = cv2.erode(near, k)
+    depth[valid & ((depth - lo) > jump_mm)] = 0.0
+
+
+def ray_normal_cos(depth: NDArray[np.float32], K: FloatArray, half: int) -> NDArray[np.float32]:
+    """|cos| of the angle between each pixel's ray and the depth map's surface normal.
+
+    Normals are the cross product of central differences of the back-projected points
+    over ``half`` pixels; 0 where a difference reaches an invalid pixel.
+    """
+    h, w = depth.shape
+    fx, fy, cx, cy = float(K[0, 0]), float(K[1, 1]), float(K[0, 2]), float(K[1, 2])
+    u = (np.arange(w, dtype=np.float32) - np.float32(cx)) / np.float32(fx)
+    v = (np.arange(h, dtype=np.float32) - np.float32(cy)) / np.float32(fy)
+    X = depth * u[None, :]
+    Y = depth * v[:, None]
+    P = np.stack([X, Y, depth], axis=-1)
+    valid = depth > 0
+    k = half
+    du = np.zeros_like(P)
+    dv = np.zeros_like(P)
+    du[:, k:-k] = P[:, 2 * k:] - P[:, : -2 * k]
+    dv[k:-k] = P[2 * k:] - P[: -2 * k]
+    ok = np.zeros_like(valid)
+    ok[k:-k, k:-k] = (valid[k:-k, 2 * k:] & valid[k:-k, : -2 * k] & valid[2 * k:, k:-k]
+                      & valid[: -2 * k, k:-k] & valid[k:-k, k:-k])
+    n = np.cross(du, dv)
+    nn = np.linalg.norm(n, axis=-1)
+    rn = np.linalg.norm(P, axis=-1)
+    dot = np.abs(np.einsum("ijk,ijk->ij", n, P))
+    cos = np.zeros(depth.shape, np.float32)
+    good = ok & (nn > 0) & (rn > 0)
+    cos[good] = (dot[good] / (nn[good] * rn[good])).astype(np.float32)
+    return cos
+
+
 def compute_depth(ref: View, src: View, depth_range: tuple[float, float],
                   params: StereoParams | None = None) -> DepthMap | None:
     """Depth map of ``ref`` from the pair (ref, src), in ref's rectified camera.
@@ -192,9 +246,19 @@ def compute_depth(ref: View, src: View, depth_range: tuple[float, float],
     with np.errstate(divide="ignore", invalid="ignore"):
         depth[valid] = (fb / disp[valid]).astype(np.float32)
     depth[(depth < zmin * 0.9) | (depth > zmax * 1.1)] = 0.0
-    if params.edge_px > 0:
-        drop_depth_edges(depth, params.edge_px, params.jump_mm)
+    if params.edge_px > 0 or params.edge_far_px > 0:
+        src_depth = depth.copy()
+        if params.edge_px > 0:
+            drop_depth_edges(depth, params.edge_px, params.jump_mm)
+        if params.edge_far_px > 0:
+            far = src_depth.copy()
+            drop_far_edges(far, params.edge_far_px, params.jump_mm)
+            depth[far == 0] = 0.0
     K_r = np.asarray(P1[:3, :3], dtype=np.float64)
     R_r = np.asarray(R1, dtype=np.float64) @ ref.R
     t_r = np.asarray(R1, dtype=np.float64) @ ref.t
-    return DepthMap(ref.name, depth, K_r, R_r, t_r, left)
+    cos = ray_normal_cos(depth, K_r, params.normal_px)
+    if params.min_cos > 0:
+        depth[cos < params.min_cos] = 0.0
+        cos[depth == 0] = 0.0
+    return DepthMap(ref.name, depth, K_r, R_r, t_r, left, cos=cos)
