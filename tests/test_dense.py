@@ -176,6 +176,8 @@ def test_spread_fills_and_smooths() -> None:
     t2, _ = spread(g, 1.0, tsdf, weight, 1, fill_only=False)
     inner = (g[0] == 2) & (g[1] == 2) & (g[2] == 2)
     assert abs(t2[inner][0] - (-0.5)) < 1e-5  # a plane stays where it is
+    t3, _ = spread(g, 1.0, tsdf, weight, 2, fill_only=False, sigma=1.0)
+    assert abs(t3[inner][0] - (-0.5)) < 0.05 and t3[hole] > 1.0
 
 
 def test_builtin_rejects_bad_views(views: list[View]) -> None:

@@ -59,13 +59,14 @@ class BuiltinParams:
     free_space_weight: float = 0.3
     cos_power: float = 1.0
     """Fusion weight of a depth: ``cos(ray, normal) ** cos_power`` (0: all weigh 1)."""
-    spread_voxels: int = 2
-    """Radius (voxels) of the weighted box filter of the fused distances (0: none)."""
+    spread_voxels: int = 3
+    """Radius (voxels) of the weighted filter of the fused distances (0: none). It smooths
+    the depth noise and fills voxels that no depth map saw (free space above the base
+    would otherwise stay inside the loose object hull and make bubbles)."""
     spread_fill_only: bool = False
-    """The box filter only fills voxels that no depth map observed (False: smooths all)."""
-    full_support: int = 0
-    """Fusion weight of a depth confirmed by k neighbouring maps: ``min(k, full_support) /
-    full_support`` (0: all weigh 1)."""
+    """The filter only fills voxels that no depth map observed (False: smooths all)."""
+    spread_sigma: float = 1.2
+    """Gaussian filter of this sigma (voxels, cut at ``spread_voxels``); 0: a box filter."""
     band_in_mm: float = 12.0
     silhouette_margin_px: float = 1.0
     z_min_mm: float = -2.0
@@ -246,10 +247,11 @@ def fuse_depths(st: DepthStage, p: BuiltinParams) -> DenseResult:
     t4 = time.perf_counter()
     trunc = p.trunc_voxels * p.voxel_mm
     act = np.ascontiguousarray(band.points[:, band.active])
-    tsdf, weight = integrate(act, depths, trunc, p.free_space_weight, p.cos_power,
-                              p.full_support)
-    tsdf, weight = spread(act, p.voxel_mm, tsdf, weight, p.spread_voxels, p.spread_fill_only)
+    tsdf, weight = integrate(act, depths, trunc, p.free_space_weight, p.cos_power)
+    observed = float((weight > 0).mean()) if len(weight) else 0.0
     hull_d = sil.distance(act, cutoff=trunc)
+    tsdf, weight = spread(act, p.voxel_mm, tsdf, weight, p.spread_voxels, p.spread_fill_only,
+                          p.spread_sigma)
     box_d = box.distance(act)
     fused = np.where(weight > 0, tsdf, np.minimum(hull_d, trunc)).astype(np.float32)
     sdf_act = np.maximum(np.maximum(fused, hull_d), box_d)
@@ -297,7 +299,7 @@ def fuse_depths(st: DepthStage, p: BuiltinParams) -> DenseResult:
         "voxel_mm": p.voxel_mm,
         "band_voxels": int(band.points.shape[1]),
         "band_voxels_active": int(band.active.sum()),
-        "observed_voxel_fraction": float((weight > 0).mean()) if len(weight) else 0.0,
+        "observed_voxel_fraction": observed,
         "mesh_vertices": len(mesh.vertices),
         "mesh_faces": len(mesh.faces),
         "watertight": bool(mesh.is_watertight),

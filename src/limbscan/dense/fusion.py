@@ -170,14 +170,11 @@ def make_band(sil: Silhouettes, box: Box, voxel: float, band_in_mm: float) -> Ba
 
 
 def integrate(points: F32, depths: list[DepthMap], trunc_mm: float, free_weight: float = 1.0,
-              cos_power: float = 0.0, full_support: int = 0
-              ) -> tuple[NDArray[np.float32], NDArray[np.float32]]:
+              cos_power: float = 0.0) -> tuple[NDArray[np.float32], NDArray[np.float32]]:
     """Mean truncated signed distance (mm) of voxels (3 x N) over the depth maps, and weights.
 
     With ``cos_power`` > 0 each depth weighs ``cos ** cos_power`` (its ray-normal angle,
-    :attr:`DepthMap.cos`): depths seen at grazing angles are the noisiest. With
-    ``full_support`` > 0 a depth confirmed by fewer neighbouring maps (:attr:`DepthMap.support`)
-    weighs ``support / full_support``.
+    :attr:`DepthMap.cos`): depths seen at grazing angles are the noisiest.
     """
     n = points.shape[1]
     acc = np.zeros(n, np.float32)
@@ -192,14 +189,10 @@ def integrate(points: F32, depths: list[DepthMap], trunc_mm: float, free_weight:
         # Free space far in front of a depth weighs less than a nearby surface: a voxel just
         # inside the limb whose projection falls on the base beside it must not be carved.
         wgt = np.where(ok, np.where(sdf > tr, fw, np.float32(1.0)), np.float32(0.0))
-        if (cos_power > 0 and dm.cos is not None) or (full_support > 0 and dm.support is not None):
+        if cos_power > 0 and dm.cos is not None:
             flat, inside = pixel_index(u, v, *dm.size)
-            if cos_power > 0 and dm.cos is not None:
-                c = np.where(inside, dm.cos.reshape(-1)[flat], np.float32(0.0))
-                wgt = wgt * np.power(np.maximum(c, np.float32(0.05)), np.float32(cos_power))
-            if full_support > 0 and dm.support is not None:
-                sup = np.minimum(dm.support.reshape(-1)[flat], full_support).astype(np.float32)
-                wgt = wgt * (sup * np.float32(1.0 / full_support))
+            c = np.where(inside, dm.cos.reshape(-1)[flat], np.float32(0.0))
+            wgt = wgt * np.power(np.maximum(c, np.float32(0.05)), np.float32(cos_power))
         acc += wgt * np.minimum(sdf, tr)
         wsum += wgt
     mean = np.zeros(n, np.float32)
@@ -208,8 +201,10 @@ def integrate(points: F32, depths: list[DepthMap], trunc_mm: float, free_weight:
 
 
 def spread(points: F32, voxel: float, tsdf: NDArray[np.float32], weight: NDArray[np.float32],
-           radius: int, fill_only: bool) -> tuple[NDArray[np.float32], NDArray[np.float32]]:
-    """Weighted box filter (``2 * radius + 1`` voxels) of the fused distances on the voxel grid.
+           radius: int, fill_only: bool, sigma: float = 0.0
+           ) -> tuple[NDArray[np.float32], NDArray[np.float32]]:
+    """Weighted filter of the fused distances on the voxel grid: a box of ``2 * radius + 1``
+    voxels, or a Gaussian of ``sigma`` voxels cut at ``radius``.
 
     With ``fill_only`` only voxels that no depth map observed take the weighted mean of
     their observed neighbours (free space above the base that every depth map missed
@@ -225,12 +220,18 @@ def spread(points: F32, voxel: float, tsdf: NDArray[np.float32], weight: NDArray
     dims = tuple(int(d) + 1 for d in ijk.max(axis=1))
     flat = np.ravel_multi_index((ijk[0], ijk[1], ijk[2]), dims)
     size = 2 * radius + 1
+
+    def filt(a: NDArray[np.float32]) -> NDArray[np.float32]:
+        if sigma > 0:
+            return np.asarray(ndimage.gaussian_filter(a, sigma, mode="constant", truncate=radius / sigma))
+        return np.asarray(ndimage.uniform_filter(a, size=size, mode="constant"))
+
     acc = np.zeros(int(np.prod(dims)), np.float32)
     acc[flat] = tsdf * weight
-    acc = ndimage.uniform_filter(acc.reshape(dims), size=size, mode="constant").reshape(-1)[flat]
+    acc = filt(acc.reshape(dims)).reshape(-1)[flat]
     wsum = np.zeros(int(np.prod(dims)), np.float32)
     wsum[flat] = weight
-    wsum = ndimage.uniform_filter(wsum.reshape(dims), size=size, mode="constant").reshape(-1)[flat]
+    wsum = filt(wsum.reshape(dims)).reshape(-1)[flat]
     mean = np.zeros_like(tsdf)
     np.divide(acc, wsum, out=mean, where=wsum > 1e-6)
     if fill_only:

@@ -92,8 +92,6 @@ class StereoParams:
     """Depths within this many pixels of a nearer surface (the far side of a depth jump)
     are dropped too: a point on the near surface's rim projects onto them by rounding
     and would read free space through the limb."""
-    min_cos: float = 0.0
-    """Depths seen at a grazing angle (|cos| of the ray-normal angle below this) are dropped."""
     normal_px: int = 2
     """Half-width (px) of the central differences that estimate the depth map's normals."""
 
@@ -258,7 +256,4 @@ def compute_depth(ref: View, src: View, depth_range: tuple[float, float],
     R_r = np.asarray(R1, dtype=np.float64) @ ref.R
     t_r = np.asarray(R1, dtype=np.float64) @ ref.t
     cos = ray_normal_cos(depth, K_r, params.normal_px)
-    if params.min_cos > 0:
-        depth[cos < params.min_cos] = 0.0
-        cos[depth == 0] = 0.0
     return DepthMap(ref.name, depth, K_r, R_r, t_r, left, cos=cos)
