@@ -82,6 +82,10 @@ class MasksConfig:
     base_thickness_mm: float = 12.0
     """Thickness of the marker base under the marker plane: the mask is swept down the base
     normal by this much, so that the base's side faces are object (0: markers on a sheet)."""
+    min_markers_for_bounds: int = 6
+    """Frames showing fewer markers keep the plain marker prism (no tighter bounds, no
+    removal of floating parts): a plane and ring fitted to a few markers seen from low
+    down can be far off."""
     drop_floating: bool = True
     """Remove mask parts whose lower edge, with background under it, meets the ground
     outside the prism's foot (background objects joined to the limb in the image)."""

@@ -674,7 +674,10 @@ def segment_frame(image: np.ndarray, cfg: MasksConfig, prior: MarkerPrior | None
     ch, cw = crop.shape[:2]
     shift = np.array([x0, y0], np.int32)
     roi_c: np.ndarray
-    if prior is not None and prior.bounds:
+    # a plane and ring fitted to a few markers seen from low down can be far off: the
+    # tighter bounds and the floating-part test need markers around the base
+    sure = prior is not None and prior.n_markers >= cfg.min_markers_for_bounds
+    if prior is not None and prior.bounds and sure:
         roi_c = np.zeros((ch, cw), np.uint8)
         for poly in prior.bounds:
             roi_c = cv2.bitwise_or(roi_c, _polygon_mask((ch, cw), poly - shift))
@@ -727,7 +730,7 @@ def segment_frame(image: np.ndarray, cfg: MasksConfig, prior: MarkerPrior | None
         m = grabcut_mask(crop, init, cfg.grabcut_size, cfg.grabcut_iterations)
         m = cv2.bitwise_and(m, roi_c)
     m = keep_on_base(m, seed_c)
-    if prior is not None and cfg.drop_floating:
+    if prior is not None and cfg.drop_floating and sure:
         gap = max(4, int(0.03 * float(np.hypot(ch, cw))))
         kept = keep_on_base(drop_floating(m, prior, (x0, y0), cfg.base_thickness_mm, gap), seed_c)
         dropped = (m > 0) & (kept == 0)
