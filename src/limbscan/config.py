@@ -198,6 +198,9 @@ class DenseConfig:
     """Built-in backend: stereo partners per reference view (one depth map each)."""
     carve_views: int = 60
     """Built-in backend: views whose masks carve the silhouette hull."""
+    carve_votes: int = 2
+    """Built-in backend: a point is carved only when at least this many views put it
+    outside their mask (one wrong mask cannot carve the limb away)."""
     silhouette_margin_px: float = 1.0
     """Built-in backend: masks are grown by this many pixels before carving."""
     band_mm: float = 12.0

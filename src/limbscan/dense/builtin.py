@@ -54,6 +54,9 @@ class BuiltinParams:
     num_views: int = 40
     pairs_per_view: int = 2
     carve_views: int = 60
+    carve_votes: int = 2
+    """Views that must put a point outside their mask to carve it (2: one wrong mask,
+    e.g. a frame whose mask lost the limb, carves nothing)."""
     voxel_mm: float = 1.0
     trunc_voxels: float = 4.0
     free_space_weight: float = 0.3
@@ -147,7 +150,7 @@ def compute_depths(views: list[View], p: BuiltinParams) -> DepthStage:
     target0 = look_at_point(usable)
     carve_idx = select_references(usable, p.carve_views, target0)
     carve = [usable[i] for i in carve_idx]
-    sil_obj = Silhouettes.from_views(carve, p.silhouette_margin_px)
+    sil_obj = Silhouettes.from_views(carve, p.silhouette_margin_px, p.carve_votes)
     r = p.search_radius_mm
     search = Box(np.array([target0[0] - r, target0[1] - r, p.z_min_mm]),
                  np.array([target0[0] + r, target0[1] + r, p.z_min_mm + p.search_height_mm]))

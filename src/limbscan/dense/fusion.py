@@ -49,6 +49,9 @@ class Silhouettes:
     margin_px: float
     upper: list[NDArray[np.float32]] | None = None
     z_split: float = 0.0
+    votes: int = 1
+    """A point is carved when at least this many views put it outside their mask (the
+    ``votes``-th largest distance is used): one wrong mask cannot carve the limb."""
 
     @staticmethod
     def signed_distance(mask: NDArray[np.bool_]) -> NDArray[np.float32]:
@@ -58,12 +61,12 @@ class Silhouettes:
         return np.asarray(outside - inside, dtype=np.float32)
 
     @classmethod
-    def from_views(cls, views: list[View], margin_px: float) -> Silhouettes:
-        return cls(views, [cls.signed_distance(v.mask) for v in views], margin_px)
+    def from_views(cls, views: list[View], margin_px: float, votes: int = 1) -> Silhouettes:
+        return cls(views, [cls.signed_distance(v.mask) for v in views], margin_px, votes=votes)
 
     def with_upper(self, masks: list[NDArray[np.bool_]], z_split: float) -> Silhouettes:
         return Silhouettes(self.views, self.sdf_px, self.margin_px,
-                           [self.signed_distance(m) for m in masks], z_split)
+                           [self.signed_distance(m) for m in masks], z_split, self.votes)
 
     def distance(self, pts: F32, min_views: int = 3, cutoff: float = np.inf) -> NDArray[np.float32]:
         """Silhouette signed distance (mm) of world points (3 x N); +inf where too few views see them.
@@ -72,7 +75,9 @@ class Silhouettes:
         views (their value is then only a lower bound above ``cutoff``).
         """
         n = pts.shape[1]
-        best = np.full(n, -np.inf, np.float32)
+        # the `votes` largest distances so far, largest first (best = the votes-th)
+        top = np.full((max(1, self.votes), n), -np.inf, np.float32)
+        best = top[-1]
         seen = np.zeros(n, np.int32)
         active = np.arange(n)
         sub = pts
@@ -90,8 +95,13 @@ class Silhouettes:
             if self.upper is not None:
                 d_px = np.where(sub[2] > self.z_split, self.upper[k].reshape(-1)[flat], d_px)
             d_mm = (d_px - np.float32(self.margin_px)) * (z * np.float32(1.0 / v.K[0, 0]))
-            best[active] = np.maximum(best[active], np.where(ok, d_mm, -np.inf))
+            new = np.where(ok, d_mm, -np.inf).astype(np.float32)
+            for j in range(top.shape[0]):  # insert into the sorted top list
+                cur = top[j, active]
+                top[j, active] = np.maximum(cur, new)
+                new = np.minimum(cur, new)
             seen[active] += ok
+        best = top[-1].copy()
         far = best > cutoff
         best[(seen < min_views) & ~far] = np.inf
         return best
