@@ -475,13 +475,8 @@ def map_from_poses(
     return rec if rec.num_reg_images() >= 2 else None
 
 
-def refine_model(rec: pycolmap.Reconstruction, threads: int, loss_scale_px: float = 1.0) -> None:
-    """Global bundle adjustment of poses and points with a Cauchy loss (intrinsics fixed).
-
-    COLMAP's mapper ends with a plain least-squares global BA; a robust loss keeps
-    the residual mismatches of a few frames (motion blur, bad tracks) from pulling
-    the poses of the others (on the ci synthetic scans it halves the camera-centre
-    error)."""
+def robust_ba_options(threads: int, loss_scale_px: float) -> pycolmap.BundleAdjustmentOptions:
+    """Bundle-adjustment options: intrinsics fixed, Cauchy loss of ``loss_scale_px``."""
     ba = pycolmap.BundleAdjustmentOptions()
     ba.refine_focal_length = False
     ba.refine_principal_point = False
@@ -490,7 +485,17 @@ def refine_model(rec: pycolmap.Reconstruction, threads: int, loss_scale_px: floa
     ba.ceres.loss_function_type = pycolmap.LossFunctionType.CAUCHY
     ba.ceres.loss_function_scale = loss_scale_px
     ba.ceres.solver_options.num_threads = threads
-    pycolmap.bundle_adjustment(rec, ba)
+    return ba
+
+
+def refine_model(rec: pycolmap.Reconstruction, threads: int, loss_scale_px: float = 1.0) -> None:
+    """Global bundle adjustment of poses and points with a Cauchy loss (intrinsics fixed).
+
+    COLMAP's mapper ends with a plain least-squares global BA; a robust loss keeps
+    the residual mismatches of a few frames (motion blur, bad tracks) from pulling
+    the poses of the others (on the ci synthetic scans it halves the camera-centre
+    error)."""
+    pycolmap.bundle_adjustment(rec, robust_ba_options(threads, loss_scale_px))
 
 
 def anchor_to_marker_poses(rec: pycolmap.Reconstruction, poses: dict[str, MarkerPose],
@@ -518,14 +523,7 @@ def anchor_to_marker_poses(rec: pycolmap.Reconstruction, poses: dict[str, Marker
         cfg.set_constant_cam_intrinsics(camera_id)
     for point_id in rec.points3D:
         cfg.add_variable_point(point_id)
-    ba = pycolmap.BundleAdjustmentOptions()
-    ba.refine_focal_length = False
-    ba.refine_principal_point = False
-    ba.refine_extra_params = False
-    ba.print_summary = False
-    ba.ceres.loss_function_type = pycolmap.LossFunctionType.CAUCHY
-    ba.ceres.loss_function_scale = loss_scale_px
-    ba.ceres.solver_options.num_threads = threads
+    ba = robust_ba_options(threads, loss_scale_px)
     summary = pycolmap.create_default_bundle_adjuster(ba, cfg, rec).solve()
     residuals = centre_residuals(rec, poses)
     values = list(residuals.values()) or [0.0]
