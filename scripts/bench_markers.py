@@ -33,6 +33,7 @@ import cv2
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from limbscan import srgb
 from limbscan.cli import main as cli_main
 from limbscan.config import MarkersConfig, PipelineConfig
 from limbscan.fileio import read_json, write_json, write_text
@@ -63,11 +64,7 @@ def kabsch(src: np.ndarray, dst: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 def linear_light_blur(img: np.ndarray, sigma: float) -> np.ndarray:
     """What a real camera does and the renderer does not: blur in linear light, then the
     sRGB tone curve."""
-    lin = (img.astype(np.float32) / 255.0)
-    lin = np.where(lin <= 0.04045, lin / 12.92, ((lin + 0.055) / 1.055) ** 2.4)
-    lin = cv2.GaussianBlur(lin, (0, 0), sigma)
-    enc = np.where(lin <= 0.0031308, 12.92 * lin, 1.055 * np.power(lin, 1 / 2.4) - 0.055)
-    return np.clip(np.rint(255.0 * enc), 0, 255).astype(np.uint8)
+    return srgb.to_srgb8(cv2.GaussianBlur(srgb.to_linear(img), (0, 0), sigma))
 
 
 def bench_one(folder: Path, every: int, correct_dilation: bool = True, tone: str = "linear",

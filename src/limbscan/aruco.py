@@ -30,6 +30,7 @@ from scipy.optimize import least_squares
 from scipy.sparse import lil_matrix
 from scipy.spatial.transform import Rotation
 
+from limbscan import srgb
 from limbscan.errors import ConfigError
 
 log = logging.getLogger(__name__)
@@ -129,7 +130,7 @@ class MarkerDetector:
             return out
         found: dict[int, list[np.ndarray]] = {}
         deltas: list[float] = []
-        edges = srgb_to_linear(gray) if self.tone == "srgb" else gray
+        edges = 255.0 * srgb.to_linear(gray) if self.tone == "srgb" else gray
         for c, i in zip(corners, ids.ravel(), strict=True):
             found.setdefault(int(i), []).append(np.asarray(c, np.float64).reshape(4, 2))
         for tag_id, quads in sorted(found.items()):
@@ -170,14 +171,6 @@ def remove_dilation(tags: FrameObservations, dilation_px: float) -> FrameObserva
     stacked = np.stack([tags[i] for i in tag_ids])
     moved = stacked - dilation_px * _edge_offsets(stacked)
     return {i: moved[k] for k, i in enumerate(tag_ids)}
-
-
-def srgb_to_linear(gray: np.ndarray) -> np.ndarray:
-    """8-bit sRGB-encoded grey levels to linear light on the same 0-255 scale (float32),
-    the IEC 61966-2-1 transfer function."""
-    v = np.asarray(gray, np.float32) / 255.0
-    lin = np.where(v <= 0.04045, v / 12.92, ((v + 0.055) / 1.055) ** 2.4)
-    return (255.0 * lin).astype(np.float32)
 
 
 def undistort_points(pts: np.ndarray, K: np.ndarray, dist: np.ndarray) -> np.ndarray:

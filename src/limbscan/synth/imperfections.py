@@ -11,6 +11,7 @@ import math
 import cv2
 import numpy as np
 
+from limbscan import srgb
 from limbscan.inputs import CameraIntrinsics
 
 
@@ -41,9 +42,7 @@ def apply_exposure_and_noise(img: np.ndarray, gain: float, rng: np.random.Genera
     """Scale the linear-light image ``img`` (float, [0, 1]) by ``gain``, encode it with the
     sRGB tone curve, and add Gaussian read and shot noise (in 8-bit units); returns
     uint8."""
-    from limbscan.synth.render import linear_to_srgb
-
-    f = linear_to_srgb(np.asarray(img, np.float32) * np.float32(gain))
+    f = srgb.to_srgb(np.asarray(img, np.float32) * np.float32(gain))
     if rng is not None and (read_sigma > 0 or shot_scale > 0):
         sigma = np.sqrt(np.float32(read_sigma**2) + np.float32(shot_scale) * f)
         f += sigma * rng.standard_normal(img.shape, dtype=np.float32)

@@ -16,6 +16,7 @@ from typing import Any
 import numpy as np
 import trimesh
 
+from limbscan import srgb
 from limbscan.errors import MissingToolError
 from limbscan.synth import markers_base as mb
 from limbscan.synth import texture as tx
@@ -233,23 +234,6 @@ def create_context() -> Any:
                                "libgl1-mesa-dri (scripts/setup.sh does this)") from exc
 
 
-def srgb_to_linear(img: np.ndarray) -> np.ndarray:
-    """0-255 sRGB-encoded values to linear light in [0, 1] (IEC 61966-2-1), float32."""
-    v = np.asarray(img, np.float32) / 255.0
-    return np.where(v <= 0.04045, v / 12.92, ((v + 0.055) / 1.055) ** 2.4).astype(np.float32)
-
-
-def linear_to_srgb(lin: np.ndarray) -> np.ndarray:
-    """Linear light (clipped to [0, 1]) to sRGB-encoded values on a 0-255 scale, float32."""
-    v = np.clip(np.asarray(lin, np.float32), 0.0, 1.0)
-    return (255.0 * np.where(v <= 0.0031308, 12.92 * v,
-                             1.055 * np.power(v, 1.0 / 2.4) - 0.055)).astype(np.float32)
-
-
-def linear_to_srgb8(lin: np.ndarray) -> np.ndarray:
-    return np.clip(np.rint(linear_to_srgb(lin)), 0, 255).astype(np.uint8)
-
-
 class Renderer:
     """Renders a :class:`Scene` at a fixed size; one GL context per renderer."""
 
@@ -275,7 +259,7 @@ class Renderer:
             fmt = (vbo, "3f 3f 2f", "in_pos", "in_normal", "in_uv")
             vao = ctx.vertex_array(self.prog, [fmt], index_buffer=ibo)
             id_vao = ctx.vertex_array(self.id_prog, [(vbo, "3f 20x", "in_pos")], index_buffer=ibo)
-            img = np.ascontiguousarray(srgb_to_linear(d.texture).astype("f2"))
+            img = np.ascontiguousarray(srgb.to_linear(d.texture).astype("f2"))
             tex = ctx.texture((img.shape[1], img.shape[0]), 3, img.tobytes(), dtype="f2")
             tex.build_mipmaps()
             tex.filter = (moderngl.LINEAR_MIPMAP_LINEAR, moderngl.LINEAR)
@@ -297,7 +281,7 @@ class Renderer:
 
     def render(self, K: np.ndarray, R: np.ndarray, t: np.ndarray) -> np.ndarray:
         """An (H, W, 3) uint8 RGB image (sRGB-encoded :meth:`render_linear`)."""
-        return linear_to_srgb8(self.render_linear(K, R, t))
+        return srgb.to_srgb8(self.render_linear(K, R, t))
 
     def render_linear(self, K: np.ndarray, R: np.ndarray, t: np.ndarray) -> np.ndarray:
         """An (H, W, 3) float32 RGB image in linear light (texture filtering and the
@@ -308,7 +292,7 @@ class Renderer:
         self.fbo.use()
         self.ctx.enable(moderngl.DEPTH_TEST)
         self.ctx.disable(moderngl.CULL_FACE)
-        sky = srgb_to_linear(np.asarray(self.scene.sky, np.float64) * 255.0)
+        sky = srgb.to_linear(np.asarray(self.scene.sky, np.float64) * 255.0)
         self.fbo.clear(*map(float, sky), 1.0, depth=1.0)
         self.prog["mvp"].write(mvp)
         for d, vao, _, tex in self.items:
