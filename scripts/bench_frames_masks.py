@@ -5,14 +5,14 @@ Speed: a 1080p video (``--video`` or a procedural test-scene video rendered here
 through stage A (frames/s = decoded frames / stage time, both decode passes included),
 then stage B runs on the selected frames with each backend (masks/s).
 
-IoU (``--iou SCAN ...``, folders made by ``limbscan synth``): masks of the frames that
-have a ground-truth object mask (``ground_truth/masks/object/``), against it; blurred
-frames (which stage A drops) are reported apart.
+IoU (``--iou SCAN ...``, folders made by ``limbscan synth``): stages A, C and B run as
+the pipeline runs them (``--preset``), with each backend and ``masks.prior``; the masks
+of the frames stage A selects are compared with ``ground_truth/masks/object/``.
 
 Writes ``bench/frames_masks.json`` and ``bench/frames_masks.md``.
 
     python scripts/bench_frames_masks.py                       # speed only
-    python scripts/bench_frames_masks.py --iou /tmp/limbscan-cache/tt-conical-ci-0 --stride 2
+    python scripts/bench_frames_masks.py --no-speed --iou /tmp/limbscan-cache/tt-conical-ci-0
 """
 
 from __future__ import annotations
@@ -34,17 +34,13 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "src"))
 
-from limbscan.config import MasksConfig, load_preset  # noqa: E402
+from limbscan.config import load_preset  # noqa: E402
 from limbscan.inputs import inspect_folder  # noqa: E402
+from limbscan.runner import run_pipeline  # noqa: E402
 from limbscan.scanfolder import ScanFolder  # noqa: E402
 from limbscan.segmentation import (  # noqa: E402
-    OnnxSegmenter,
-    aruco_detector,
-    detect_markers,
-    marker_prior,
     mask_iou,
     model_path,
-    segment_frame,
 )
 from limbscan.stages.frames import extract_frames  # noqa: E402
 from limbscan.stages.masks import segment  # noqa: E402
@@ -57,7 +53,7 @@ from limbscan.testscene import (  # noqa: E402
     scan_yaml_text,
     write_video,
 )
-from limbscan.video import probe_video, stream_frames  # noqa: E402
+from limbscan.video import probe_video  # noqa: E402
 
 BACKENDS: dict[str, dict[str, Any]] = {
     "onnx+grabcut": {"backend": "onnx", "refine": "grabcut"},
@@ -124,52 +120,45 @@ def _have_model() -> bool:
     return True
 
 
-def bench_iou(folder: Path, stride: int, backends: list[str]) -> dict[str, Any]:
+def bench_iou(folder: Path, preset: str, backends: list[str], priors: list[str],
+              work: Path) -> dict[str, Any]:
+    """Run stages A, C and B (the pipeline's order) on a synthetic scan with each backend
+    and prior, and compare the selected frames' masks with the ground truth."""
     si = inspect_folder(folder)
     gt_dir = folder / "ground_truth" / "masks" / "object"
-    cams = json.loads((folder / "ground_truth" / "cameras.json").read_text())
-    blurred = {f["index"] for f in cams["frames"] if f.get("blurred", False)}
-    idx = sorted(int(p.stem[6:]) for p in gt_dir.glob("frame_*.png"))[::stride]
-    det = aruco_detector(si.info.markers.dictionary)
-    model = OnnxSegmenter(model_path("u2netp")) if _have_model() else None
-    priors = {}
-    images = {}
-    mc = MasksConfig()
-    for i, img in stream_frames(probe_video(si.video), select=idx):
-        corners, _ = detect_markers(det, img)
-        images[i] = img
-        priors[i] = marker_prior(corners, si.camera.K, si.camera.dist, si.info.markers.size_mm,
-                                 mc.max_height_mm, mc.footprint_margin, mc.base_thickness_mm)
-    res: dict[str, Any] = {"scan": folder.name, "frames": len(idx),
-                           "blurred_frames": len([i for i in idx if i in blurred])}
+    scan = ScanFolder(folder, work)
+    base = load_preset(preset)
+    res: dict[str, Any] = {"scan": folder.name, "preset": preset}
     for name in backends:
         over = BACKENDS[name]
-        if over["backend"] == "onnx" and model is None:
+        if over["backend"] == "onnx" and not _have_model():
             continue
-        cfg = dataclasses.replace(MasksConfig(), **over)
-        per: dict[int, float] = {}
-        t0 = time.perf_counter()
-        for i in idx:
-            m = segment_frame(images[i], cfg, priors[i], model if over["backend"] == "onnx" else None)
-            gt = cv2.imread(str(gt_dir / f"frame_{i:06d}.png"), cv2.IMREAD_GRAYSCALE)
-            if gt is None:
-                raise SystemExit(f"cannot read {gt_dir / f'frame_{i:06d}.png'}")
-            per[i] = mask_iou(m.mask, gt)
-        dt = time.perf_counter() - t0
-        sharp = [v for i, v in per.items() if i not in blurred]
-        allv = list(per.values())
-        worst = min(per, key=lambda k: per[k])
-        res[name] = {
-            "sharp_mean": round(float(np.mean(sharp)), 4) if sharp else None,
-            "sharp_min": round(float(np.min(sharp)), 4) if sharp else None,
-            "all_mean": round(float(np.mean(allv)), 4), "all_min": round(float(np.min(allv)), 4),
-            "worst_frame": worst, "worst_blurred": worst in blurred,
-            "seconds_per_mask": round(dt / len(idx), 2),
-            "per_frame": {str(k): round(v, 4) for k, v in per.items()},
-        }
-        print(f"{folder.name} {name}: sharp mean {res[name]['sharp_mean']} min "
-              f"{res[name]['sharp_min']}; all mean {res[name]['all_mean']} min "
-              f"{res[name]['all_min']}", flush=True)
+        for prior in priors:
+            cfg = dataclasses.replace(base, masks=dataclasses.replace(base.masks, prior=prior,
+                                                                      **over))
+            t0 = time.perf_counter()
+            run_pipeline(scan, cfg, si, to_stage="masks")
+            dt = time.perf_counter() - t0
+            report = json.loads(scan.masks_report.read_text())
+            per: dict[str, float] = {}
+            for rec in report["per_frame"]:
+                gt = cv2.imread(str(gt_dir / rec["frame"]), cv2.IMREAD_GRAYSCALE)
+                if gt is None:
+                    raise SystemExit(f"no ground-truth mask {gt_dir / rec['frame']}")
+                m = cv2.imread(str(scan.mask_path(rec["frame"])), cv2.IMREAD_GRAYSCALE)
+                per[rec["frame"]] = mask_iou(m, gt)
+            worst = min(per, key=lambda k: per[k])
+            key = f"{name}, {prior} prior"
+            res.setdefault("frames", len(per))
+            res[key] = {
+                "mean": round(float(np.mean(list(per.values()))), 4),
+                "min": round(per[worst], 4), "worst_frame": worst,
+                "frames_with_map_prior": report.get("frames_with_map_prior", 0),
+                "seconds": round(dt, 1),
+                "per_frame": {k: round(v, 4) for k, v in per.items()},
+            }
+            print(f"{folder.name} {key}: mean {res[key]['mean']} min {res[key]['min']} "
+                  f"({worst})", flush=True)
     return res
 
 
@@ -187,16 +176,14 @@ def write_markdown(path: Path, data: dict[str, Any]) -> None:
                          f"{m['masks_per_s']} masks/s ({m['seconds_per_mask']} s/mask) |")
         lines.append("")
     if data.get("iou"):
-        lines += ["## Mask IoU vs ground_truth/masks/object", "",
-                  "| scan | backend | frames | sharp mean | sharp min | all mean | all min |",
-                  "|---|---|---|---|---|---|---|"]
+        lines += ["## Mask IoU vs ground_truth/masks/object (the frames stage A selects)", "",
+                  "| scan | preset | backend, prior | frames | mean | min (frame) |",
+                  "|---|---|---|---|---|---|"]
         for r in data["iou"]:
-            for name in BACKENDS:
-                if name in r:
-                    v = r[name]
-                    lines.append(f"| {r['scan']} | {name} | {r['frames']} "
-                                 f"({r['blurred_frames']} blurred) | {v['sharp_mean']} | "
-                                 f"{v['sharp_min']} | {v['all_mean']} | {v['all_min']} |")
+            for key, v in r.items():
+                if isinstance(v, dict):
+                    lines.append(f"| {r['scan']} | {r['preset']} | {key} | {r['frames']} | "
+                                 f"{v['mean']} | {v['min']} ({v['worst_frame']}) |")
         lines.append("")
     path.write_text("\n".join(lines))
 
@@ -210,8 +197,12 @@ def main() -> int:
     ap.add_argument("--masks", type=int, default=6, help="frames kept for the masks timing")
     ap.add_argument("--no-speed", action="store_true", help="skip the speed benchmark")
     ap.add_argument("--iou", type=Path, nargs="*", default=[], help="synthetic scan folders")
-    ap.add_argument("--stride", type=int, default=1, help="use every n-th ground-truth mask")
+    ap.add_argument("--preset", default="ci", help="preset of the IoU runs")
     ap.add_argument("--backends", nargs="*", default=list(BACKENDS), choices=list(BACKENDS))
+    ap.add_argument("--priors", nargs="*", default=["map"], choices=["map", "frame"],
+                    help="masks.prior values to compare")
+    ap.add_argument("--work", type=Path, default=None,
+                    help="work folders of the IoU runs (default: a temporary folder)")
     ap.add_argument("--out", type=Path, default=ROOT / "bench")
     args = ap.parse_args()
     os.environ.setdefault("OMP_NUM_THREADS", "1")
@@ -226,7 +217,10 @@ def main() -> int:
                 data["speed"]["video"] = f"test scene, {args.views * args.repeats} frames"
         else:
             data["speed"] = bench_speed(args.video_scan, args.masks)
-    data["iou"] = [bench_iou(s, args.stride, args.backends) for s in args.iou]
+    with tempfile.TemporaryDirectory() as tmp:
+        work = args.work or Path(tmp)
+        data["iou"] = [bench_iou(s, args.preset, args.backends, args.priors, work / s.name)
+                       for s in args.iou]
     args.out.mkdir(parents=True, exist_ok=True)
     stem = "frames_masks" if not args.no_speed else "frames_masks_iou"
     (args.out / f"{stem}.json").write_text(json.dumps(data, indent=2) + "\n")

@@ -19,6 +19,8 @@ from limbscan.segmentation import (
     aruco_detector,
     detect_markers,
     drop_floating,
+    hull_consistent,
+    map_prior,
     marker_prior,
     mask_iou,
     model_path,
@@ -31,6 +33,7 @@ from limbscan.testscene import (
     SceneRenderer,
     camera_yaml_text,
     look_at,
+    marker_centres,
     orbit,
     scan_yaml_text,
     write_video,
@@ -252,6 +255,54 @@ def test_marker_prior_bounds_the_object(views: list[tuple[np.ndarray, np.ndarray
     assert prior2.n_markers == len(corners) and prior2.base.min() > 30
 
 
+def _in_bounds(prior: MarkerPrior, gt: np.ndarray) -> float:
+    bounds = np.zeros(gt.shape, np.uint8)
+    for poly in prior.bounds:
+        cv2.fillPoly(bounds, [poly.reshape(-1, 1, 2)], 255)
+    return np.count_nonzero((gt > 0) & (bounds > 0)) / np.count_nonzero(gt)
+
+
+def test_map_prior_uses_every_marker(views: list[tuple[np.ndarray, np.ndarray]]) -> None:
+    """From the map and the frame's pose, a prior holds all markers (also those a frame
+    does not show) and bounds the object as tightly as the ring's detections do."""
+    h = SCENE.marker_mm / 2
+    square = np.array([[-h, h, 0], [h, h, 0], [h, -h, 0], [-h, -h, 0]])
+    corners_mm = [square + np.array([x, y, 0.0]) for x, y in marker_centres(SCENE)]
+    (R, t), (img, gt) = orbit(5, elevation_deg=28)[1], views[1]
+    prior = map_prior(corners_mm, R, t, SCENE.K, np.zeros(5), SCENE.marker_mm, 600.0, 1.0)
+    assert prior is not None and prior.plane is not None
+    assert prior.n_markers == SCENE.n_markers
+    detected = marker_prior(detect_markers(aruco_detector(SCENE.dictionary), img)[0], SCENE.K,
+                            np.zeros(5), SCENE.marker_mm, 600.0, 1.0)
+    assert detected is not None and detected.n_markers < SCENE.n_markers
+    assert _in_bounds(prior, gt) > 0.99
+    # the base centre is the world origin (the centre of the marker ring)
+    assert np.linalg.norm(prior.plane[1] - t) < 0.5
+    # a pose that puts the markers behind the camera gives no prior
+    assert map_prior(corners_mm, R, -t, SCENE.K, np.zeros(5), SCENE.marker_mm, 600.0, 1.0) is None
+
+
+def test_hull_removes_what_one_view_alone_holds(views: list[tuple[np.ndarray, np.ndarray]]
+                                                ) -> None:
+    """A patch of ground in one mask (beside the board, inside the prism's foot) is cut
+    by the other views; the true masks lose nothing."""
+    poses = orbit(5, elevation_deg=28)
+    masks = [gt.copy() for _, gt in views]
+    R, t = poses[0]
+    X = np.array([0.0, -215.0, 0.0]) @ R.T + t  # on the ground, 65 mm beyond the board
+    u, v = (SCENE.K @ X / X[2])[:2]
+    patch = np.zeros_like(masks[0])
+    cv2.circle(patch, (round(u), round(v)), 12, 255, -1)
+    assert np.count_nonzero(patch & masks[0]) == 0
+    masks[0] = masks[0] | patch
+    r_max = SCENE.marker_ring_mm + SCENE.marker_mm
+    cut = hull_consistent(masks, poses, SCENE.K, np.zeros(5), r_max, 2 * r_max,
+                          (-10.0, 10.0, 600.0), 5.0, 2)
+    assert np.count_nonzero(cut[0] & patch) < 0.05 * np.count_nonzero(patch)
+    for (_, gt), m in zip(views, cut, strict=True):
+        assert mask_iou(m, gt) > 0.995
+
+
 @pytest.mark.parametrize("backend", ["grabcut", pytest.param("onnx", marks=needs_u2netp)])
 def test_test_scene_iou(views: list[tuple[np.ndarray, np.ndarray]], backend: str) -> None:
     det = aruco_detector(SCENE.dictionary)
@@ -281,7 +332,8 @@ def frames_done(tmp_path_factory: pytest.TempPathFactory,
     (folder / "camera.yaml").write_text(camera_yaml_text(SCENE))
     (folder / "scan.yaml").write_text(
         scan_yaml_text(SCENE)
-        + "config:\n  frames:\n    target_frames: 3\n    min_frames: 3\n    window_s: 0.1\n")
+        + "config:\n  frames:\n    target_frames: 3\n    min_frames: 3\n    window_s: 0.1\n"
+        "  markers:\n    min_frames: 3\n")
     frames = [img for img, _ in views[:3] for _ in range(4)]
     write_video(folder / "video.mp4", frames, 12.0, (SCENE.width, SCENE.height))
     work = root / "work"
@@ -330,6 +382,8 @@ def test_stage_grabcut_end_to_end(frames_done: tuple[Path, Path], tmp_path: Path
         assert mask is not None
         assert mask_iou(mask, views[i // 4][1]) >= 0.93, rec
         assert rec["markers"] >= 4 and 0.05 < rec["foreground_fraction"] < 0.6
+        assert rec["prior"] == "map"  # stage C ran first: its map bounds every frame
+    assert report["frames_with_map_prior"] == 3
 
 
 # --------------------------------------------------------------------------- synthetic scan

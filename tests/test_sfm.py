@@ -22,6 +22,7 @@ from limbscan import colmap_sfm as cs
 from limbscan.config import PipelineConfig, overlay
 from limbscan.errors import ConfigError, StageError
 from limbscan.inputs import CameraIntrinsics, inspect_folder
+from limbscan.markerfiles import MarkerPose, load_marker_poses
 from limbscan.runner import STAGES, Stage, read_done, run_pipeline
 from limbscan.scanfolder import STAGE_FOLDERS, ScanFolder
 from limbscan.stages.sfm import reconstruct_sparse
@@ -126,7 +127,7 @@ def test_sfm_end_to_end_metric_accuracy(rendered: Path, tmp_path: Path) -> None:
     # the marker-pose check keeps matches consistent with the poses, drops a wrong frame's
     db_copy = tmp_path / "check.db"
     shutil.copy(scan.sfm_database, db_copy)
-    poses = cs.load_marker_poses(scan.marker_cameras)
+    poses = load_marker_poses(scan.marker_cameras)
     stats = cs.filter_matches_by_poses(db_copy, poses, 4.0)
     assert stats["pairs_checked"] >= 40
     assert stats["pairs_removed"] <= 0.1 * stats["pairs_checked"]
@@ -145,7 +146,7 @@ def test_sfm_end_to_end_metric_accuracy(rendered: Path, tmp_path: Path) -> None:
 
     before = inliers_of_bad()
     turn = cv2.Rodrigues(np.radians([8.0, 8.0, 0.0]))[0]
-    poses[bad] = cs.MarkerPose(turn @ poses[bad].R, poses[bad].t)
+    poses[bad] = MarkerPose(turn @ poses[bad].R, poses[bad].t)
     stats = cs.filter_matches_by_poses(db_copy, poses, 4.0)
     assert stats["pairs_removed"] >= 1
     assert inliers_of_bad() < 0.5 * before  # most of the wrong frame's matches are gone
@@ -230,7 +231,7 @@ def test_a_frame_far_from_its_marker_pose_is_dropped_and_cross_checked(rendered:
     assert rep["alignment"]["residual_max_mm"] < 10.0
     # the other frames are held at their marker-map poses; the wrong one is not
     rec = pycolmap.Reconstruction(scan.sfm_model_dir)
-    poses = cs.load_marker_poses(scan.marker_cameras)
+    poses = load_marker_poses(scan.marker_cameras)
     assert rep["anchor"]["frames_fixed"] >= 18
     for img in rec.images.values():
         if img.has_pose and img.name != bad:
@@ -255,7 +256,7 @@ def test_missing_mask_and_unknown_init_frame_fail_before_work(rendered: Path,
 
 def test_pose_pairs_follow_view_overlap() -> None:
     cams = ring_cameras(n_per_ring=12, elevations_deg=(30.0,))
-    poses = {f"f{i:02d}": cs.MarkerPose(R, t) for i, (R, t) in enumerate(cams)}
+    poses = {f"f{i:02d}": MarkerPose(R, t) for i, (R, t) in enumerate(cams)}
     names = [*sorted(poses), "nopose"]
     pairs = cs.pose_pairs(names, poses, neighbours=4, max_angle_deg=70.0)
     assert all(a < b for a, b in pairs) and len(set(pairs)) == len(pairs)

@@ -39,44 +39,12 @@ import pycolmap
 from limbscan.fileio import read_json, write_text
 from limbscan.inputs import CameraIntrinsics
 from limbscan.logs import progress
+from limbscan.markerfiles import MarkerPose
 
 log = logging.getLogger(__name__)
 
 MIN_IMAGE_POINTS = 15
 """An image with fewer triangulated observations than this does not count as registered."""
-
-
-@dataclass(frozen=True)
-class MarkerPose:
-    """A camera pose from the marker map: x_cam = R X_world + t (mm, marker frame)."""
-
-    R: np.ndarray
-    t: np.ndarray
-    n_tags: int = 0
-    """Tags the marker stage saw in this frame."""
-    rms_px: float = 0.0
-    """The frame's corner reprojection RMS in the marker map (px)."""
-
-    @property
-    def centre(self) -> np.ndarray:
-        return np.asarray(-self.R.T @ self.t)
-
-    @property
-    def axis(self) -> np.ndarray:
-        """Viewing direction (the camera's +z) in the world frame."""
-        return np.asarray(self.R[2])
-
-
-def load_marker_poses(path: Path) -> dict[str, MarkerPose]:
-    """Read ``03_markers/cameras.json`` into name -> pose (frames without markers are absent)."""
-    data = read_json(path)
-    frames = data.get("frames", {}) if isinstance(data, dict) else {}
-    out = {}
-    for name, entry in frames.items():
-        R = np.asarray(entry["R"], dtype=np.float64).reshape(3, 3)
-        t = np.asarray(entry["t"], dtype=np.float64).reshape(3)
-        out[name] = MarkerPose(R, t, int(entry.get("n_tags", 0)), float(entry.get("rms_px", 0.0)))
-    return out
 
 
 def load_intrinsics(path: Path) -> CameraIntrinsics:

@@ -69,7 +69,13 @@ class MasksConfig:
     refine: Literal["none", "grabcut"] = "grabcut"
     """Refine the model's mask with GrabCut seeded from it."""
     use_markers: bool = True
-    """Use detected ArUco markers to crop and to keep only the object on the base."""
+    """Use the ArUco markers to crop and to keep only the object on the base."""
+    prior: Literal["map", "frame"] = "map"
+    """Where a frame's marker prior comes from. ``map``: every marker of stage C's map,
+    projected with the frame's pose from stage C (also the markers hidden or out of view,
+    so a frame low down that shows two markers is bounded as well as one that shows the
+    ring); frames stage C did not pose fall back to ``frame``. ``frame``: the markers
+    detected in the frame."""
     max_height_mm: float = 600.0
     """Tallest object above the marker plane: the crop is the projected prism over the
     marker outline up to this height."""
@@ -82,6 +88,12 @@ class MasksConfig:
     base_thickness_mm: float = 12.0
     """Thickness of the marker base under the marker plane: the mask is swept down the base
     normal by this much, so that the base's side faces are object (0: markers on a sheet)."""
+    hull_votes: int = 2
+    """Masks of the frames stage C posed are cut to their common visual hull: a voxel
+    goes when this many views see it outside their masks (a patch of ground that one view
+    took for the base; 2: one wrong mask carves nothing; 0: off)."""
+    hull_voxel_mm: float = 5.0
+    """Voxel size of that hull (mm); each mask keeps its own outline within half a voxel."""
     min_markers_for_bounds: int = 6
     """Frames showing fewer markers keep the plain marker prism (no tighter bounds, no
     removal of floating parts): a plane and ring fitted to a few markers seen from low

@@ -61,10 +61,10 @@ class Stage:
 STAGES: tuple[Stage, ...] = (
     Stage("frames", "limbscan.stages.frames:extract_frames", ("frames",),
           ("opencv-contrib-python-headless", "av"), "select sharp frames from the video/photos"),
-    Stage("masks", "limbscan.stages.masks:segment", ("masks",),
-          ("onnxruntime", "opencv-contrib-python-headless"), "segment the limb and its base"),
     Stage("markers", "limbscan.stages.markers:map_markers", ("markers",),
           ("opencv-contrib-python-headless", "scipy"), "ArUco marker map: scale and poses"),
+    Stage("masks", "limbscan.stages.masks:segment", ("masks",),
+          ("onnxruntime", "opencv-contrib-python-headless"), "segment the limb and its base"),
     Stage("sfm", "limbscan.stages.sfm:reconstruct_sparse", ("sfm",), ("pycolmap",),
           "COLMAP structure-from-motion, aligned to the marker frame"),
     Stage("dense", "limbscan.stages.dense:reconstruct_dense", ("dense",),

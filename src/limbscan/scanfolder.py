@@ -14,6 +14,10 @@ Layout (``<work>/``)::
     report/      timings.json, report.html
     result/      limb.ply/.stl/.obj, measurements.json/.csv
 
+The folder numbers follow the paper's order of sections; the runner's order is
+frames, markers, masks, sfm, dense, smooth, measure (stage B's masks use stage C's
+marker map and poses).
+
 The input folder is never written to. The default work folder is a sibling of the
 input folder named ``<input name>.limbscan``; ``--work DIR`` chooses another.
 

@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import logging
 import os
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -196,6 +197,21 @@ def marker_prior(corners: list[np.ndarray], K: np.ndarray, dist: np.ndarray, siz
             log.debug("marker %d of %d is off the rings: left out", k, len(corners))
             return other
     return prior
+
+
+def map_prior(corners_mm: Sequence[np.ndarray], R: np.ndarray, t: np.ndarray, K: np.ndarray,
+              dist: np.ndarray, size_mm: float, max_height_mm: float, margin: float,
+              base_thickness_mm: float = 0.0) -> MarkerPrior | None:
+    """The prior from the marker map (stage C): every marker of the base, seen or not,
+    projected with the frame's pose (``x_cam = R X + t``, mm). A frame that shows two
+    markers low down gets the same bounds as one that shows the whole ring."""
+    corners = []
+    for c in corners_mm:
+        X = np.asarray(c, np.float64).reshape(4, 3) @ np.asarray(R).T + np.asarray(t)
+        if np.all(X[:, 2] > 1.0):  # in front of the camera
+            corners.append(_project(X, K, dist))
+    return marker_prior(corners, K, dist, size_mm, max_height_mm, margin, base_thickness_mm,
+                        retries=0)
 
 
 def _marker_prior(corners: list[np.ndarray], K: np.ndarray, dist: np.ndarray, size_mm: float,
@@ -400,6 +416,10 @@ def _clip_front(foot: np.ndarray, top: np.ndarray) -> np.ndarray:
 
 
 def _project(P: np.ndarray, K: np.ndarray, dist: np.ndarray) -> np.ndarray:
+    """Camera-frame points (in front of the camera) to pixels."""
+    if not np.any(dist):
+        uvw = P @ np.asarray(K, np.float64).T
+        return np.asarray(uvw[:, :2] / uvw[:, 2:3])
     img, _ = cv2.projectPoints(P.reshape(-1, 1, 3), np.zeros(3), np.zeros(3), K, dist)
     return np.asarray(img.reshape(-1, 2))
 
@@ -559,8 +579,9 @@ def add_base_sides(image: np.ndarray, mask: np.ndarray, prior: MarkerPrior, dept
       band is ground;
     * and the band does not look like what lies beyond it, one more band down (median
       colours at least ``min_contrast`` apart in CIELAB; not tested where nothing lies
-      beyond, out of the crop): for a base with no side faces seen (a sheet on the
-      floor) the band is floor, as is what lies beyond."""
+      beyond, or less than a quarter of the band's area, out of the crop): for a base
+      with no side faces seen (a sheet on the floor) the band is floor, as is what lies
+      beyond."""
     swept = sweep(mask, prior, -depth_mm, shift)
     band = (swept > 0) & (mask == 0)
     if np.count_nonzero(band) < 16:
@@ -584,10 +605,10 @@ def add_base_sides(image: np.ndarray, mask: np.ndarray, prior: MarkerPrior, dept
         if not np.any(above):
             continue
         med = float(np.median(gray[above]))
-        if np.count_nonzero(beyond) >= 8:
+        if np.count_nonzero(beyond) >= max(8, 0.25 * np.count_nonzero(sel)):
             contrast = float(np.linalg.norm(np.median(lab[sel], axis=0)
                                             - np.median(lab[beyond], axis=0)))
-        else:  # the band runs out of the crop: nothing to compare it with
+        else:  # the band runs out of the crop: nothing (or too little) to compare it with
             contrast = float("inf")
         log.debug("base side part %d: %d px, strip above %.0f (paper %.0f), contrast %.1f", k,
                   np.count_nonzero(sel), med, level, contrast)
@@ -767,6 +788,78 @@ def segment_frame(image: np.ndarray, cfg: MasksConfig, prior: MarkerPrior | None
         if np.any(edge):
             flags.append("touches_border")
     return FrameMask(full, prior.n_markers if prior is not None else 0, flags)
+
+
+def hull_consistent(masks: Sequence[np.ndarray], poses: Sequence[tuple[np.ndarray, np.ndarray]],
+                    K: np.ndarray, dist: np.ndarray, radius_mm: float, foot_radius_mm: float,
+                    z_range_mm: tuple[float, float, float], voxel_mm: float, votes: int
+                    ) -> list[np.ndarray]:
+    """The masks cut to their common visual hull: what a mask holds must be inside the
+    masks of the other views too.
+
+    Voxels (``voxel_mm``, marker frame) fill the object's bound: a cylinder of
+    ``radius_mm`` about the z axis from the marker plane up to ``z_range_mm[2]`` (the
+    limb) and a slab of ``foot_radius_mm`` from ``z_range_mm[0]`` to ``z_range_mm[1]``
+    (the base). A voxel is carved when at least ``votes`` views (``poses``:
+    ``x_cam = R X + t``, mm) see it outside their masks, grown by half a voxel (one
+    wrong mask carves nothing); each mask is then cut to the splat of the voxels left,
+    grown by half a voxel and 2 px, so its outline stays its own. A patch of ground or
+    background that a single view took for the base is not in the other views' masks
+    and goes."""
+    h, w = masks[0].shape
+    v = float(voxel_mm)
+    z_lo, z_hi, z_top = z_range_mm
+    r = max(radius_mm, foot_radius_mm)
+    g = np.arange(-r, r + 1e-9, v)
+    zs = np.arange(z_lo, z_top + 1e-9, v)
+    X, Y = np.meshgrid(g, g, indexing="ij")
+    rr = np.hypot(X, Y).ravel()
+    cols = []
+    for z in zs:
+        sel = ((rr <= radius_mm) & (0.0 <= z)) | ((rr <= foot_radius_mm) & (z_lo <= z <= z_hi))
+        if np.any(sel):
+            cols.append(np.column_stack([X.ravel()[sel], Y.ravel()[sel], np.full(sel.sum(), z)]))
+    P = np.concatenate(cols)
+
+    def pixels(R: np.ndarray, t: np.ndarray, pts: np.ndarray
+               ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Pixel columns, rows, in-image flags and depths (mm) of ``pts``."""
+        Xc = pts @ np.asarray(R, np.float64).T + np.asarray(t, np.float64)
+        front = Xc[:, 2] > 1.0
+        uv = np.full((len(pts), 2), -1, np.int64)
+        if np.any(front):
+            uv[front] = np.round(_project(Xc[front], K, dist)).astype(np.int64)
+        ok = front & (uv[:, 0] >= 0) & (uv[:, 0] < w) & (uv[:, 1] >= 0) & (uv[:, 1] < h)
+        return uv[:, 0], uv[:, 1], ok, Xc[:, 2]
+
+    def disc(radius_px: float) -> np.ndarray:
+        k = 2 * int(np.ceil(radius_px)) + 1
+        return cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (k, k))
+
+    half = 0.87 * float(K[0, 0]) * v  # half a voxel's diagonal, in px at 1 mm depth
+    outside = np.zeros(len(P), np.int32)
+    for m, (R, t) in zip(masks, poses, strict=True):
+        u, vv, ok, z = pixels(R, t, P)
+        if not np.any(ok):
+            continue
+        grown = cv2.dilate(m, disc(half / float(np.median(z[ok]))))
+        hit = np.zeros(len(P), bool)
+        hit[ok] = grown[vv[ok], u[ok]] > 0
+        outside += ok & ~hit
+    kept = P[outside < votes]
+    out = []
+    for m, (R, t) in zip(masks, poses, strict=True):
+        u, vv, ok, z = pixels(R, t, kept)
+        if not np.any(ok):
+            out.append(np.zeros_like(m))
+            continue
+        centres = np.zeros((h, w), np.uint8)
+        centres[vv[ok], u[ok]] = 255
+        # fill between the voxel centres (grown by the near voxels' size), half a voxel
+        # more and 2 px
+        splat = cv2.dilate(centres, disc(1.5 * half / float(np.percentile(z[ok], 2)) + 2.0))
+        out.append(cv2.bitwise_and(m, splat))
+    return out
 
 
 def mask_iou(a: np.ndarray, b: np.ndarray) -> float:

@@ -1,12 +1,16 @@
 """Stage B `masks`: one mask per frame covering the limb and its marker base.
 
-The frames' ArUco markers (dictionary from scan.yaml) give a prior for each frame:
-the base outline, and the prism over it up to ``masks.max_height_mm`` that bounds the
-object. The segmentation backend (an offline ONNX salient-object model, or GrabCut
-with no weights) runs on the crop around that prism; the component(s) standing on the
-base are kept and holes are filled. Masks are ``02_masks/masks/<frame name>``, 255 =
-object, 0 = ignore. :func:`export_masks_colmap` and :func:`export_masks_openmvs` expose
-the same files under COLMAP's and OpenMVS's names.
+The ArUco markers give a prior for each frame: the base outline, and the prism over
+it up to ``masks.max_height_mm`` that bounds the object. The stage runs after stage C
+(``03_markers``): with ``masks.prior: map`` every marker of the map is projected with
+the frame's pose, so a frame that sees two markers low down is bounded as well as one
+that sees the whole ring; frames stage C did not pose use the markers detected in
+them. The segmentation backend (an offline ONNX salient-object model, or GrabCut with
+no weights) runs on the crop around that prism; the component(s) standing on the base
+are kept and holes are filled. The masks of the posed frames are then cut to their
+common visual hull (``masks.hull_votes``). Masks are ``02_masks/masks/<frame name>``,
+255 = object, 0 = ignore. :func:`export_masks_colmap` and :func:`export_masks_openmvs`
+expose the same files under COLMAP's and OpenMVS's names.
 """
 
 from __future__ import annotations
@@ -21,17 +25,20 @@ from typing import Any
 import cv2
 import numpy as np
 
-from limbscan.config import PipelineConfig
+from limbscan.config import MasksConfig, PipelineConfig
 from limbscan.errors import InputError, StageError
 from limbscan.fileio import read_json, write_image, write_json
 from limbscan.inputs import CameraIntrinsics, ScanInput
 from limbscan.logs import progress
+from limbscan.markerfiles import MarkerPose, load_marker_corners, load_marker_poses
 from limbscan.scanfolder import ScanFolder
 from limbscan.segmentation import (
     OnnxSegmenter,
     aruco_detector,
     describe_model,
     detect_markers,
+    hull_consistent,
+    map_prior,
     marker_prior,
     model_path,
     segment_frame,
@@ -146,6 +153,49 @@ def contact_sheet(path: Path, frames: Sequence[Path], masks: Sequence[np.ndarray
     write_image(path, np.vstack(rows))
 
 
+def _marker_map(scan: ScanFolder, config: PipelineConfig
+                ) -> tuple[dict[str, MarkerPose], list[np.ndarray], float]:
+    """Stage C's frame poses and marker corners for ``masks.prior: map`` (empty when the
+    prior is per frame, or when stage C has not run: every frame then uses its own
+    markers)."""
+    cfg = config.masks
+    if not cfg.use_markers or cfg.prior != "map":
+        return {}, [], 0.0
+    if not (scan.marker_map.is_file() and scan.marker_cameras.is_file()):
+        log.info("masks: no marker map (%s): priors from each frame's markers",
+                 scan.marker_map)
+        return {}, [], 0.0
+    size_mm, corners = load_marker_corners(scan.marker_map)
+    return load_marker_poses(scan.marker_cameras), list(corners.values()), size_mm
+
+
+def _cut_to_hull(masks: list[np.ndarray], records: list[dict[str, Any]],
+                 poses: dict[str, MarkerPose], corners: list[np.ndarray],
+                 cam: CameraIntrinsics | None, cfg: MasksConfig) -> dict[str, Any]:
+    """Cut the masks of the frames stage C posed to their common visual hull (in place);
+    a summary for the report."""
+    idx = [i for i, r in enumerate(records) if r["prior"] == "map"]
+    if cfg.hull_votes <= 0 or cam is None or len(idx) <= cfg.hull_votes:
+        return {"frames": 0}
+    C = np.concatenate(corners)
+    r_max = float(np.max(np.hypot(C[:, 0], C[:, 1])))
+    cut = hull_consistent([masks[i] for i in idx],
+                          [(poses[records[i]["frame"]].R, poses[records[i]["frame"]].t)
+                           for i in idx], cam.K, cam.dist, r_max,
+                          (1.0 + cfg.footprint_margin) * r_max,
+                          (-(cfg.base_thickness_mm + 10.0), 10.0, cfg.max_height_mm),
+                          cfg.hull_voxel_mm, cfg.hull_votes)
+    removed = []
+    for i, m in zip(idx, cut, strict=True):
+        before = max(int(np.count_nonzero(masks[i])), 1)
+        removed.append(1.0 - int(np.count_nonzero(m)) / before)
+        records[i]["hull_removed_fraction"] = round(removed[-1], 5)
+        masks[i] = m
+    return {"frames": len(idx), "voxel_mm": cfg.hull_voxel_mm, "votes": cfg.hull_votes,
+            "removed_fraction_mean": round(float(np.mean(removed)), 5),
+            "removed_fraction_max": round(float(np.max(removed)), 5)}
+
+
 def load_segmenter(config: PipelineConfig) -> OnnxSegmenter | None:
     """The configured ONNX model (None for the GrabCut backend); fails before any work."""
     cfg = config.masks
@@ -162,6 +212,7 @@ def segment(scan: ScanFolder, config: PipelineConfig, scan_input: ScanInput) -> 
         raise StageError("masks", f"no frames in {scan.frames_dir}", "run the frames stage first")
     model = load_segmenter(config)
     detector = aruco_detector(scan_input.info.markers.dictionary) if cfg.use_markers else None
+    poses, map_corners, size_mm = _marker_map(scan, config)
     scan.masks_dir.mkdir(parents=True, exist_ok=True)
     cam: CameraIntrinsics | None = None
     records: list[dict[str, Any]] = []
@@ -174,18 +225,27 @@ def segment(scan: ScanFolder, config: PipelineConfig, scan_input: ScanInput) -> 
         h, w = image.shape[:2]
         if cam is None or (cam.width, cam.height) != (w, h):
             cam = _frames_camera(scan, scan_input, (w, h))
-        prior = None
-        if detector is not None:
+        prior, source = None, "none"
+        pose = poses.get(frame.name)
+        if pose is not None:
+            prior = map_prior(map_corners, pose.R, pose.t, cam.K, cam.dist, size_mm,
+                              cfg.max_height_mm, cfg.footprint_margin, cfg.base_thickness_mm)
+            source = "map"
+        elif detector is not None:
             corners, _ = detect_markers(detector, image)
             prior = marker_prior(corners, cam.K, cam.dist, scan_input.info.markers.size_mm,
                                  cfg.max_height_mm, cfg.footprint_margin, cfg.base_thickness_mm)
+            source = "frame" if prior is not None else "none"
         result = segment_frame(image, cfg, prior, model)
-        write_image(scan.mask_path(frame), result.mask)
         masks.append(result.mask)
-        records.append({"frame": frame.name, "markers": result.markers,
-                        "foreground_fraction": round(float(np.count_nonzero(result.mask))
-                                                     / result.mask.size, 5),
+        records.append({"frame": frame.name, "prior": source, "markers": result.markers,
                         "flags": list(result.flags)})
+    hull = _cut_to_hull(masks, records, poses, map_corners, cam, cfg)
+    for frame, mask, r in zip(frames, masks, records, strict=True):
+        write_image(scan.mask_path(frame), mask)
+        r["foreground_fraction"] = round(float(np.count_nonzero(mask)) / mask.size, 5)
+        if not np.any(mask) and "empty" not in r["flags"]:
+            r["flags"].append("empty")
     outliers = flag_outliers([r["foreground_fraction"] for r in records], cfg.outlier_ratio)
     for r, o in zip(records, outliers, strict=True):
         if o:
@@ -194,6 +254,9 @@ def segment(scan: ScanFolder, config: PipelineConfig, scan_input: ScanInput) -> 
     empty = [r["frame"] for r in records if "empty" in r["flags"]]
     write_json(scan.masks_report, {
         "backend": cfg.backend, "refine": cfg.refine, **describe_model(model),
+        "prior": cfg.prior if cfg.use_markers else "none",
+        "frames_with_map_prior": sum(r["prior"] == "map" for r in records),
+        "hull": hull,
         "frames": len(records), "flagged": flagged, "empty": empty,
         "mean_foreground_fraction": float(np.mean([r["foreground_fraction"] for r in records])),
         "per_frame": records,

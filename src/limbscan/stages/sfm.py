@@ -28,6 +28,7 @@ from limbscan.config import PipelineConfig, SfmConfig, to_dict
 from limbscan.errors import ConfigError, InputError, StageError
 from limbscan.fileio import write_json
 from limbscan.inputs import CameraIntrinsics, ScanInput
+from limbscan.markerfiles import MarkerPose, load_marker_poses
 from limbscan.scanfolder import ScanFolder
 from limbscan.stages.masks import export_masks_colmap
 
@@ -89,7 +90,7 @@ def reconstruct_sparse(scan: ScanFolder, config: PipelineConfig, scan_input: Sca
     if not scan.marker_cameras.is_file():
         raise StageError(STAGE, f"no marker-map cameras ({scan.marker_cameras})",
                          "re-run the markers stage (--from markers)")
-    poses = cs.load_marker_poses(scan.marker_cameras)
+    poses = load_marker_poses(scan.marker_cameras)
     names = [f.name for f in frames]
     posed = [n for n in names if n in poses]
     if len(posed) < 3:
@@ -211,7 +212,7 @@ def _map_and_align(
     cfg: SfmConfig,
     threads: int,
     database: Path,
-    poses: dict[str, cs.MarkerPose],
+    poses: dict[str, MarkerPose],
     ids: dict[str, int],
     n_frames: int,
     timings: dict[str, float],
