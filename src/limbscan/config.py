@@ -92,6 +92,9 @@ class MasksConfig:
     """Masks of the frames stage C posed are cut to their common visual hull: a voxel
     goes when this many views see it outside their masks (a patch of ground that one view
     took for the base; 2: one wrong mask carves nothing; 0: off)."""
+    hull_min_fraction: float = 0.25
+    """... and at least this fraction of the views that see it do (a part of the limb
+    that the backend misses in many views, as GrabCut can, is not carved from the rest)."""
     hull_voxel_mm: float = 5.0
     """Voxel size of that hull (mm); each mask keeps its own outline within half a voxel."""
     min_markers_for_bounds: int = 6

@@ -792,8 +792,8 @@ def segment_frame(image: np.ndarray, cfg: MasksConfig, prior: MarkerPrior | None
 
 def hull_consistent(masks: Sequence[np.ndarray], poses: Sequence[tuple[np.ndarray, np.ndarray]],
                     K: np.ndarray, dist: np.ndarray, radius_mm: float, foot_radius_mm: float,
-                    z_range_mm: tuple[float, float, float], voxel_mm: float, votes: int
-                    ) -> list[np.ndarray]:
+                    z_range_mm: tuple[float, float, float], voxel_mm: float, votes: int,
+                    min_fraction: float = 0.0) -> list[np.ndarray]:
     """The masks cut to their common visual hull: what a mask holds must be inside the
     masks of the other views too.
 
@@ -801,9 +801,10 @@ def hull_consistent(masks: Sequence[np.ndarray], poses: Sequence[tuple[np.ndarra
     ``radius_mm`` about the z axis from the marker plane up to ``z_range_mm[2]`` (the
     limb) and a slab of ``foot_radius_mm`` from ``z_range_mm[0]`` to ``z_range_mm[1]``
     (the base). A voxel is carved when at least ``votes`` views (``poses``:
-    ``x_cam = R X + t``, mm) see it outside their masks, grown by half a voxel (one
-    wrong mask carves nothing); each mask is then cut to the splat of the voxels left,
-    grown by half a voxel and 2 px, so its outline stays its own. A patch of ground or
+    ``x_cam = R X + t``, mm), and at least ``min_fraction`` of the views that see it,
+    see it outside their masks, grown by half a voxel (one wrong mask carves nothing);
+    each mask is then cut to the splat of the voxels left, grown by half a voxel and
+    2 px, so its outline stays its own. A patch of ground or
     background that a single view took for the base is not in the other views' masks
     and goes."""
     h, w = masks[0].shape
@@ -838,6 +839,7 @@ def hull_consistent(masks: Sequence[np.ndarray], poses: Sequence[tuple[np.ndarra
 
     half = 0.87 * float(K[0, 0]) * v  # half a voxel's diagonal, in px at 1 mm depth
     outside = np.zeros(len(P), np.int32)
+    seen = np.zeros(len(P), np.int32)
     for m, (R, t) in zip(masks, poses, strict=True):
         u, vv, ok, z = pixels(R, t, P)
         if not np.any(ok):
@@ -846,7 +848,8 @@ def hull_consistent(masks: Sequence[np.ndarray], poses: Sequence[tuple[np.ndarra
         hit = np.zeros(len(P), bool)
         hit[ok] = grown[vv[ok], u[ok]] > 0
         outside += ok & ~hit
-    kept = P[outside < votes]
+        seen += ok
+    kept = P[(outside < votes) | (outside < min_fraction * seen)]
     out = []
     for m, (R, t) in zip(masks, poses, strict=True):
         u, vv, ok, z = pixels(R, t, kept)

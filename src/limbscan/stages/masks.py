@@ -184,7 +184,7 @@ def _cut_to_hull(masks: list[np.ndarray], records: list[dict[str, Any]],
                            for i in idx], cam.K, cam.dist, r_max,
                           (1.0 + cfg.footprint_margin) * r_max,
                           (-(cfg.base_thickness_mm + 10.0), 10.0, cfg.max_height_mm),
-                          cfg.hull_voxel_mm, cfg.hull_votes)
+                          cfg.hull_voxel_mm, cfg.hull_votes, cfg.hull_min_fraction)
     removed = []
     for i, m in zip(idx, cut, strict=True):
         before = max(int(np.count_nonzero(masks[i])), 1)
@@ -192,6 +192,7 @@ def _cut_to_hull(masks: list[np.ndarray], records: list[dict[str, Any]],
         records[i]["hull_removed_fraction"] = round(removed[-1], 5)
         masks[i] = m
     return {"frames": len(idx), "voxel_mm": cfg.hull_voxel_mm, "votes": cfg.hull_votes,
+            "min_fraction": cfg.hull_min_fraction,
             "removed_fraction_mean": round(float(np.mean(removed)), 5),
             "removed_fraction_max": round(float(np.max(removed)), 5)}
 
