@@ -2,8 +2,9 @@
 
 For every phantom: render the scan with ``limbscan synth`` unless it is cached in
 ``/tmp/limbscan-cache/<phantom>-<preset>-<seed>/``, decode the video frames at the
-ground-truth indices (every ``--every``-th one) with PyAV, run the real `markers`
-stage on them and compare with ``ground_truth/markers.json`` and ``cameras.json``:
+ground-truth indices (every ``--every``-th one, blurred ones included) with PyAV, or
+run the real `frames` stage (``--every 0``: the sharp frames the pipeline keeps), run
+the real `markers` stage on them and compare with ``ground_truth/markers.json`` and ``cameras.json``:
 
 * marker corner RMS (mm) after a rigid (no scale) alignment, and directly in the
   marker frame (checks the frame definition too);
@@ -20,6 +21,7 @@ Writes ``bench_markers.json`` and ``bench_markers.md`` to ``--out``.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import shutil
 import sys
@@ -35,10 +37,10 @@ from scipy.spatial.transform import Rotation
 
 from limbscan import srgb
 from limbscan.cli import main as cli_main
-from limbscan.config import MarkersConfig, PipelineConfig
+from limbscan.config import MarkersConfig, PipelineConfig, load_preset
 from limbscan.fileio import read_json, write_json, write_text
 from limbscan.inputs import ScanInput, inspect_folder
-from limbscan.runner import Stage, run_pipeline
+from limbscan.runner import STAGES, Stage, run_pipeline
 from limbscan.scanfolder import ScanFolder
 
 
@@ -68,15 +70,17 @@ def linear_light_blur(img: np.ndarray, sigma: float) -> np.ndarray:
 
 
 def bench_one(folder: Path, every: int, correct_dilation: bool = True, tone: str = "linear",
-              linear_blur: float = 0.0) -> dict[str, Any]:
+              linear_blur: float = 0.0, preset: str = "ci") -> dict[str, Any]:
     truth_m = read_json(folder / "ground_truth" / "markers.json")
     truth_c = read_json(folder / "ground_truth" / "cameras.json")
     gt_frames = {f["index"]: f for f in truth_c["frames"]}
-    wanted = {i for i in gt_frames if i % every == 0}
-    images = decoded_frames(next(folder.glob("video.*")), wanted)
-    if linear_blur > 0:
-        images = {i: linear_light_blur(img, linear_blur) for i, img in images.items()}
     scan_input: ScanInput = inspect_folder(folder)
+    images: dict[int, np.ndarray] = {}
+    if every > 0:
+        wanted = {i for i in gt_frames if i % every == 0}
+        images = decoded_frames(next(folder.glob("video.*")), wanted)
+        if linear_blur > 0:
+            images = {i: linear_light_blur(img, linear_blur) for i, img in images.items()}
 
     def frames_stage(scan: ScanFolder, config: PipelineConfig, si: ScanInput) -> dict[str, Any]:
         scan.frames_dir.mkdir(parents=True)
@@ -88,14 +92,20 @@ def bench_one(folder: Path, every: int, correct_dilation: bool = True, tone: str
     work = Path(tempfile.mkdtemp(prefix="bench_markers_"))
     try:
         scan = ScanFolder(folder, work / "work")
-        stages = (Stage("frames", frames_stage, ("frames",)),
-                  Stage("markers", "limbscan.stages.markers:map_markers", ("markers",)))
+        markers_cfg = MarkersConfig(correct_dilation=correct_dilation,
+                                    image_tone=tone)  # type: ignore[arg-type]
+        if every > 0:
+            frames = Stage("frames", frames_stage, ("frames",))
+            config = PipelineConfig(markers=markers_cfg)
+        else:  # the frames stage A selects, with the preset's settings
+            frames = next(s for s in STAGES if s.name == "frames")
+            config = dataclasses.replace(load_preset(preset), markers=markers_cfg)
+        stages = (frames, Stage("markers", "limbscan.stages.markers:map_markers", ("markers",)))
         t0 = time.perf_counter()
-        config = PipelineConfig(markers=MarkersConfig(correct_dilation=correct_dilation,
-                                                      image_tone=tone))  # type: ignore[arg-type]
         outcomes = run_pipeline(scan, config, scan_input, stages=stages)
         seconds = next(o.seconds for o in outcomes if o.name == "markers")
         elapsed = time.perf_counter() - t0
+        n_frames = len(scan.frame_paths())
         mp = read_json(scan.marker_map)
         cams = read_json(scan.marker_cameras)["frames"]
         report = read_json(scan.markers_report)
@@ -125,7 +135,7 @@ def bench_one(folder: Path, every: int, correct_dilation: bool = True, tone: str
         centre.append(float(np.linalg.norm(-Re.T @ te + Rg.T @ tg)))
         rot.append(float(np.rad2deg(Rotation.from_matrix(Re @ Rg.T).magnitude())))
     return {
-        "frames": len(images), "frames_used": len(cams), "tags_mapped": len(ids),
+        "frames": n_frames, "frames_used": len(cams), "tags_mapped": len(ids),
         "tags_truth": len(truth_m["markers"]),
         "corner_rms_rigid_mm": rigid_rms, "corner_rms_direct_mm": direct_rms,
         "tag_error_rigid_mm": {i: round(float(e), 4) for i, e in zip(ids, per_tag, strict=True)},
@@ -147,7 +157,9 @@ def main() -> int:
                     default=["tt-conical", "tt-cylindrical", "tf-aqua", "tf-ischial"])
     ap.add_argument("--preset", default="ci")
     ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--every", type=int, default=5, help="use every N-th ground-truth frame")
+    ap.add_argument("--every", type=int, default=5,
+                    help="use every N-th ground-truth frame (0: the frames stage A selects, "
+                         "as the pipeline runs)")
     ap.add_argument("--cache", type=Path, default=Path("/tmp/limbscan-cache"))
     ap.add_argument("--no-correct-dilation", dest="correct_dilation", action="store_false",
                     help="markers.correct_dilation: false")
@@ -168,7 +180,7 @@ def main() -> int:
                 print(f"synth {ph} failed ({code})", file=sys.stderr)
                 continue
         results[ph] = bench_one(folder, args.every, args.correct_dilation, args.tone,
-                                args.linear_blur)
+                                args.linear_blur, args.preset)
         print(ph, json.dumps(results[ph], indent=1))
     targets = {"corner_rms_rigid_mm": 0.05, "camera_centre_median_mm": 0.5, "scale_error_percent": 0.05,
                "rotation_median_deg": 0.1}
