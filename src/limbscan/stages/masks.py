@@ -231,8 +231,8 @@ def segment(scan: ScanFolder, config: PipelineConfig, scan_input: ScanInput) -> 
         if pose is not None:
             prior = map_prior(map_corners, pose.R, pose.t, cam.K, cam.dist, size_mm,
                               cfg.max_height_mm, cfg.footprint_margin, cfg.base_thickness_mm)
-            source = "map"
-        elif detector is not None:
+            source = "map" if prior is not None else "none"
+        if prior is None and detector is not None:
             corners, _ = detect_markers(detector, image)
             prior = marker_prior(corners, cam.K, cam.dist, scan_input.info.markers.size_mm,
                                  cfg.max_height_mm, cfg.footprint_margin, cfg.base_thickness_mm)
