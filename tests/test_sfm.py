@@ -233,6 +233,8 @@ def test_a_frame_far_from_its_marker_pose_is_dropped_and_cross_checked(rendered:
     rec = pycolmap.Reconstruction(scan.sfm_model_dir)
     poses = load_marker_poses(scan.marker_cameras)
     assert rep["anchor"]["frames_fixed"] >= 18
+    # its features do not reproject at the wrong marker pose: it is not held there
+    assert bad not in rep["anchor"]["frames_explained_by_marker_pose"]
     for img in rec.images.values():
         if img.has_pose and img.name != bad:
             assert np.linalg.norm(img.projection_center() - poses[img.name].centre) < 1e-3

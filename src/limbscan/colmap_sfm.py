@@ -501,6 +501,22 @@ def anchor_to_marker_poses(rec: pycolmap.Reconstruction, poses: dict[str, Marker
             "usable": bool(summary.is_solution_usable())}
 
 
+def reprojection_at_pose(rec: pycolmap.Reconstruction, name: str, pose: MarkerPose
+                         ) -> float | None:
+    """Median reprojection error (px) of the registered image ``name``'s triangulated
+    observations were the image at ``pose`` (None: not registered, or no points)."""
+    image = next((im for im in rec.images.values() if im.name == name and im.has_pose), None)
+    if image is None:
+        return None
+    obs = [(p.xy, rec.points3D[p.point3D_id].xyz) for p in image.points2D if p.has_point3D()]
+    if not obs:
+        return None
+    xy = np.array([o[0] for o in obs], np.float64)
+    X = np.array([o[1] for o in obs], np.float64)
+    uv = rec.cameras[image.camera_id].img_from_cam(X @ pose.R.T + pose.t)
+    return float(np.median(np.linalg.norm(np.asarray(uv)[:, :2] - xy, axis=1)))
+
+
 def deregister_images(rec: pycolmap.Reconstruction, names: Sequence[str]) -> None:
     """Deregister the images called ``names`` (their points lose those observations)."""
     wanted = set(names)

@@ -190,7 +190,11 @@ class SfmConfig:
     """Frames whose marker-map reprojection RMS exceeds this are refined by features."""
     anchor_max_disagreement_mm: float = 5.0
     """Frames whose aligned SfM centre lies farther than this from their marker-map
-    centre (one of the two is wrong) are refined by features."""
+    centre (one of the two is wrong) are refined by features ..."""
+    anchor_max_reprojection_px: float = 1.0
+    """... unless their triangulated features reproject at the marker-map pose within
+    this median error (px): then both poses explain the features (a low, grazing view
+    with a hundred points on the plate) and the frame is held at its marker pose."""
     init_pair: tuple[str, ...] = ()
     """Two frame names to start the first mapping attempt from (empty: COLMAP chooses)."""
     seed: int = 0

@@ -137,10 +137,20 @@ def reconstruct_sparse(scan: ScanFolder, config: PipelineConfig, scan_input: Sca
     if cfg.anchor_to_markers:
         t = time.perf_counter()
         disagreement = cs.centre_residuals(rec, poses)
-        reliable = {n for n, p in poses.items()
-                    if p.n_tags >= cfg.anchor_min_tags and p.rms_px <= cfg.anchor_max_rms_px
-                    and disagreement.get(n, float("inf")) <= cfg.anchor_max_disagreement_mm}
+        trusted = {n for n, p in poses.items()
+                   if p.n_tags >= cfg.anchor_min_tags and p.rms_px <= cfg.anchor_max_rms_px}
+        reliable = {n for n in trusted
+                    if disagreement.get(n, float("inf")) <= cfg.anchor_max_disagreement_mm}
         anchor = cs.anchor_to_marker_poses(rec, poses, reliable, threads)
+        # a frame left free whose features, triangulated from the held frames, reproject as
+        # well at its marker pose: both poses explain its few, grazing features, and the
+        # marker map is the better held
+        explained = {n for n in trusted - reliable if n in disagreement
+                     and (e := cs.reprojection_at_pose(rec, n, poses[n])) is not None
+                     and e <= cfg.anchor_max_reprojection_px}
+        if explained:
+            anchor = cs.anchor_to_marker_poses(rec, poses, reliable | explained, threads)
+        anchor["frames_explained_by_marker_pose"] = sorted(explained)
         cs.drop_weak_images(rec)
         timings["anchor_s"] = time.perf_counter() - t
         log.info("sfm: %d frames held at their marker-map poses, %d refined by features; "
