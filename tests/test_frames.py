@@ -254,3 +254,19 @@ def test_synth_scan_never_keeps_blurred_frames(synth_scan, tmp_path: Path) -> No
            and any(j not in blurred for j in range(max(0, i - half), min(n, i + half + 1)))]
     assert not bad
     assert len(kept) >= 20
+
+
+def test_stream_frames_selects_many_frames(tmp_path: Path) -> None:
+    """A selection of 150 of 300 frames (a 2-minute video's kept frames) decodes: a flat
+    ffmpeg select sum of that many terms failed to parse."""
+    from limbscan.video import probe_video, stream_frames
+
+    rng = np.random.default_rng(0)
+    frames = [np.full((48, 64, 3), (i * 37) % 256, np.uint8) + rng.integers(0, 3, (48, 64, 3),
+                                                                           dtype=np.uint8)
+              for i in range(300)]
+    write_video(tmp_path / "v.mp4", frames, FPS, (64, 48))
+    wanted = list(range(1, 300, 2))
+    got = [(i, img.shape) for i, img in stream_frames(probe_video(tmp_path / "v.mp4"),
+                                                      select=wanted)]
+    assert [i for i, _ in got] == wanted and all(s == (48, 64, 3) for _, s in got)

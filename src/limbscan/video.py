@@ -148,6 +148,16 @@ def scaled_size(width: int, height: int, target_width: int) -> tuple[int, int]:
     return w, h
 
 
+def select_expression(indices: Sequence[int]) -> str:
+    """ffmpeg ``select`` expression true on the given frame indices: a balanced sum of
+    ``eq(n,i)`` terms (a flat sum of more than about a hundred fails to parse)."""
+    terms = [f"eq(n\\,{int(i)})" for i in indices]
+    while len(terms) > 1:
+        terms = [f"({terms[k]}+{terms[k + 1]})" if k + 1 < len(terms) else terms[k]
+                 for k in range(0, len(terms), 2)]
+    return terms[0] if terms else "0"
+
+
 def stream_frames(info: VideoInfo, size: tuple[int, int] | None = None, gray: bool = False,
                   select: Sequence[int] | None = None, log_path: Path | None = None,
                   threads: int = 0) -> Iterator[tuple[int, np.ndarray]]:
@@ -165,8 +175,7 @@ def stream_frames(info: VideoInfo, size: tuple[int, int] | None = None, gray: bo
         wanted = sorted(set(int(i) for i in select))
         if not wanted:
             return
-        terms = "+".join(f"eq(n\\,{i})" for i in wanted)
-        filters.append(f"select='{terms}'")
+        filters.append(f"select='{select_expression(wanted)}'")
     if (w, h) != (info.width, info.height):
         filters.append(f"scale={w}:{h}:flags=area")
     argv = [str(ffmpeg), "-nostdin", "-v", "error", "-threads", str(threads), "-i", str(info.path)]
