@@ -232,6 +232,16 @@ def check_accuracy(scan: ScanFolder, centres: dict[int, tuple[float, float]],
         Re, te = np.array(cams[name]["R"]), np.array(cams[name]["t"])
         centre_err.append(np.linalg.norm(-Re.T @ te - (-Rg.T @ tg)))
         rot_err.append(np.rad2deg(Rotation.from_matrix(Re @ Rg.T).magnitude()))
+    # the corner observations stage D adjusts with: the map's corners reproject onto them
+    observed = read_json(scan.marker_observations)["frames"]
+    assert set(observed) == set(cams)
+    for name, tags in observed.items():
+        Re, te = np.array(cams[name]["R"]), np.array(cams[name]["t"])
+        for i, entry in tags.items():
+            X = np.array(mp["markers"][i]["corners_mm"]) @ Re.T + te
+            uv = X @ K.T
+            err = np.linalg.norm(uv[:, :2] / uv[:, 2:] - np.array(entry["corners_px"]), axis=1)
+            assert err.max() < 1.0 and entry["sigma_px"] >= 0.0
     return {"corner_rms": corner_rms, "direct_rms": direct_rms,
             "scale_err": abs(float(sides.mean()) / SIZE - 1),
             "centre_med": float(np.median(centre_err)), "rot_med": float(np.median(rot_err)),

@@ -97,8 +97,9 @@ def test_sfm_end_to_end_metric_accuracy(rendered: Path, tmp_path: Path) -> None:
     sfm_stage = next(s for s in STAGES if s.name == "sfm")
     stages = [Stage(name, _copier(rendered, name), (name,)) for name in
               ("frames", "masks", "markers")] + [sfm_stage]
-    # the feature-only model: this scene's marker poses carry 0.3 mm of made-up noise
-    cfg = config(anchor_to_markers=False)
+    # the marker-map poses carry 0.3 mm of made-up noise and serve only the alignment;
+    # the bundle adjustment holds the (virtual) tags' corners
+    cfg = config()
     outcomes = run_pipeline(scan, cfg, inspect_folder(scan.input_dir), stages=stages)
     assert [o.status for o in outcomes] == ["ran"] * 4
     done = read_done(scan, "sfm")
@@ -109,6 +110,10 @@ def test_sfm_end_to_end_metric_accuracy(rendered: Path, tmp_path: Path) -> None:
     assert rep["strategy"] == "incremental" and rep["misregistered"] == []
     assert rep["mean_reprojection_error_px"] < 1.0
     assert rep["alignment"]["residual_median_mm"] < 1.0
+    joint = rep["marker_adjustment"]
+    assert joint["corner_points"] >= 40 and joint["rounds"] == 3
+    assert joint["history"][-1]["weight"] > 1  # corners are more precise than features
+    assert joint["corner_rms_px"] < 0.2
     assert set(rep["timings_s"]) >= {"extract_s", "match_s", "total_s"}
     assert scan.sfm_plot.is_file() and scan.sfm_points.is_file()
     assert (scan.sfm_model_txt_dir / "images.txt").is_file()
@@ -222,7 +227,7 @@ def test_a_frame_far_from_its_marker_pose_is_dropped_and_cross_checked(rendered:
     t = np.asarray(data["frames"][bad]["t"])
     data["frames"][bad]["t"] = (t - R @ np.array([60.0, 0.0, 0.0])).tolist()  # centre +60 mm x
     scan.marker_cameras.write_text(json.dumps(data))
-    run_sfm(scan, config())
+    run_sfm(scan, config(refine="anchor"))
     rep = report(scan)
     assert rep["attempts"][0]["strategy"] == "incremental"
     assert rep["attempts"][0]["misregistered"] == [bad]

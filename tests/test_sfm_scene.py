@@ -4,7 +4,9 @@ A limb-like solid of revolution on a flat base, both with a 3-D solid noise text
 (so no UV mapping is needed), ray-cast with trimesh/embree at a low resolution
 from cameras on rings around the limb. Everything is in the marker frame (mm,
 base plane z = 0). The helpers write the upstream stage folders (01_frames,
-02_masks, 03_markers) the way stages A-C will, so the `sfm` stage can run on them.
+02_masks, 03_markers) the way stages A-C will, so the `sfm` stage can run on them;
+the marker corners of 03_markers are virtual tags on the base, observed with 0.1 px
+noise from the true poses.
 """
 
 from __future__ import annotations
@@ -153,6 +155,38 @@ def perturb(R: np.ndarray, t: np.ndarray, rng: np.random.Generator, pos_mm: floa
     return R2, -R2 @ c
 
 
+def marker_corners(n_tags: int = 16, ring_mm: float = 115.0, size_mm: float = 20.0
+                   ) -> dict[int, np.ndarray]:
+    """Virtual tags on the base plane (z = 0) for stage D's corner observations: id ->
+    4x3 corners (mm). They are not drawn; only their coordinates are written."""
+    out = {}
+    h = size_mm / 2.0
+    for i in range(n_tags):
+        a = 2 * np.pi * i / n_tags
+        c = ring_mm * np.array([np.cos(a), np.sin(a)])
+        u, v = np.array([np.cos(a), np.sin(a)]), np.array([-np.sin(a), np.cos(a)])
+        xy = [c - h * u + h * v, c + h * u + h * v, c + h * u - h * v, c - h * u - h * v]
+        out[i] = np.column_stack([np.array(xy), np.zeros(4)])
+    return out
+
+
+def observe_corners(R: np.ndarray, t: np.ndarray, corners: dict[int, np.ndarray],
+                    rng: np.random.Generator, noise_px: float = 0.1) -> dict[str, object]:
+    """The tags a camera at (R, t) sees whole, as observations.json entries."""
+    K = np.array([[FX, 0.0, CX], [0.0, FY, CY], [0.0, 0.0, 1.0]])
+    out: dict[str, object] = {}
+    for i, X in corners.items():
+        xc = X @ R.T + t
+        if np.any(xc[:, 2] <= 0):
+            continue
+        uv = xc @ K.T
+        uv = uv[:, :2] / uv[:, 2:]
+        if np.all((uv >= 0) & (uv <= [WIDTH - 1, HEIGHT - 1])):
+            out[str(i)] = {"corners_px": (uv + rng.normal(0.0, noise_px, uv.shape)).tolist(),
+                           "sigma_px": noise_px}
+    return out
+
+
 def write_scan(root: Path, cameras: list[tuple[np.ndarray, np.ndarray]], scene: Scene,
                noise_seed: int = 1, blank_masks: tuple[int, ...] = (),
                marker_poses: list[tuple[np.ndarray, np.ndarray]] | None = None,
@@ -171,7 +205,12 @@ def write_scan(root: Path, cameras: list[tuple[np.ndarray, np.ndarray]], scene: 
     scan.marker_cameras.parent.mkdir(parents=True, exist_ok=True)
     rng = np.random.default_rng(noise_seed)
     frames = {}
+    observed = {}
     truth = []
+    tags = marker_corners()
+    tag_map = {str(i): {"corners_mm": (X + np.column_stack([rng.normal(0.0, 0.02, (4, 2)),
+                                                           np.zeros(4)])).tolist()}
+               for i, X in tags.items()}
     poses = marker_poses if marker_poses is not None else cameras
     for i, ((R, t), (Rm, tm)) in enumerate(zip(cameras, poses, strict=True)):
         img, msk = scene.render(R, t)
@@ -182,11 +221,16 @@ def write_scan(root: Path, cameras: list[tuple[np.ndarray, np.ndarray]], scene: 
         cv2.imwrite(str(scan.mask_path(name)), msk)
         Rn, tn = perturb(Rm, tm, rng)
         frames[name] = {"R": Rn.tolist(), "t": tn.tolist(), "n_tags": 8, "rms_px": 0.3}
+        seen = observe_corners(R, t, tags, rng)
+        if seen:
+            observed[name] = seen
         truth.append({"index": i * 10, "R": R.tolist(), "t": t.tolist()})
     scan.frames_camera.write_text(json.dumps({"model": "PINHOLE", "width": WIDTH,
                                               "height": HEIGHT, "fx": FX, "fy": FY,
                                               "cx": CX, "cy": CY}))
     scan.marker_cameras.write_text(json.dumps({"frames": frames}))
+    scan.marker_map.write_text(json.dumps({"size_mm": 20.0, "markers": tag_map}))
+    scan.marker_observations.write_text(json.dumps({"frames": observed}))
     (root / "truth.json").write_text(json.dumps({"frames": truth}))
     return inp, scan
 

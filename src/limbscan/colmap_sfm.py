@@ -501,6 +501,117 @@ def anchor_to_marker_poses(rec: pycolmap.Reconstruction, poses: dict[str, Marker
             "usable": bool(summary.is_solution_usable())}
 
 
+def _feature_residuals(rec: pycolmap.Reconstruction) -> np.ndarray:
+    """Reprojection errors (px) of every triangulated observation."""
+    errors = []
+    for image in rec.images.values():
+        if not image.has_pose:
+            continue
+        obs = [(p.xy, rec.points3D[p.point3D_id].xyz) for p in image.points2D
+               if p.has_point3D()]
+        if not obs:
+            continue
+        xy = np.array([o[0] for o in obs], np.float64)
+        X = np.array([o[1] for o in obs], np.float64)
+        T = image.cam_from_world().matrix()
+        uv = np.asarray(rec.cameras[image.camera_id].img_from_cam(X @ T[:, :3].T + T[:, 3]))
+        errors.append(np.linalg.norm(uv[:, :2] - xy, axis=1))
+    return np.concatenate(errors) if errors else np.zeros(0)
+
+
+def marker_residuals(rec: pycolmap.Reconstruction, observations: dict[str, dict[int, np.ndarray]],
+                     corners_mm: dict[int, np.ndarray]) -> np.ndarray:
+    """Reprojection errors (px) of the marker corners seen in the registered images, at the
+    images' poses in ``rec`` (marker frame) and the map's corner positions."""
+    errors = []
+    for image in rec.images.values():
+        tags = observations.get(image.name)
+        if not image.has_pose or not tags:
+            continue
+        T = image.cam_from_world().matrix()
+        cam = rec.cameras[image.camera_id]
+        for tag, xy in tags.items():
+            if tag in corners_mm:
+                uv = np.asarray(cam.img_from_cam(corners_mm[tag] @ T[:, :3].T + T[:, 3]))
+                errors.append(np.linalg.norm(uv[:, :2] - (xy + 0.5), axis=1))
+    return np.concatenate(errors) if errors else np.zeros(0)
+
+
+def _add_marker_corners(rec: pycolmap.Reconstruction, observations: dict[str, dict[int, np.ndarray]],
+                        corners_mm: dict[int, np.ndarray], weight: int) -> list[int]:
+    """Add the map's tag corners to ``rec`` as 3D points observed ``weight`` times by each
+    registered image that saw them (appended keypoints); return their point ids."""
+    tracks: dict[tuple[int, int], pycolmap.Track] = {}
+    for image in rec.images.values():
+        tags = observations.get(image.name)
+        if not image.has_pose or not tags:
+            continue
+        points2D = image.points2D
+        for tag, xy in tags.items():
+            if tag not in corners_mm:
+                continue
+            for k in range(4):
+                track = tracks.setdefault((tag, k), pycolmap.Track())
+                for _ in range(weight):
+                    track.add_element(image.image_id, len(points2D))
+                    points2D.append(pycolmap.Point2D(xy[k] + 0.5))  # COLMAP pixel convention
+    ids = []
+    for (tag, k), track in sorted(tracks.items()):
+        if len({el.image_id for el in track.elements}) >= 2:
+            ids.append(rec.add_point3D(corners_mm[tag][k], track))
+    return ids
+
+
+def adjust_with_markers(rec: pycolmap.Reconstruction, observations: dict[str, dict[int, np.ndarray]],
+                        corners_mm: dict[int, np.ndarray], threads: int, rounds: int = 3,
+                        max_weight: int = 64, loss_scale_px: float = 1.0) -> dict[str, Any]:
+    """Bundle-adjust all poses and points together with the marker corners each image saw.
+
+    ``rec`` must already be in the marker frame (mm). The map's tag corners enter as
+    constant 3D points, so the markers hold the metric scale and the frame, and the
+    features tie the frames to one another: a low frame that sees two grazing tags is
+    placed by its features, and a frame with few features by its tags. COLMAP's
+    bundle adjuster weighs every observation alike, so a corner observation is
+    entered ``w`` times, ``w = (feature RMS / corner RMS)^2`` from the previous
+    round's residuals (inverse-variance weighting of the two kinds; the first round
+    uses ``w = 1``). Cauchy loss, intrinsics fixed. ``rec``'s poses and points are
+    updated in place; its keypoints are left as they were."""
+    weight = 1
+    history = []
+    for _ in range(rounds):
+        work = pycolmap.Reconstruction(rec)
+        corner_ids = _add_marker_corners(work, observations, corners_mm, weight)
+        if not corner_ids:
+            return {"rounds": 0, "corner_points": 0}
+        cfg = pycolmap.BundleAdjustmentConfig()
+        for image_id in work.reg_image_ids():
+            cfg.add_image(image_id)
+        for camera_id in work.cameras:
+            cfg.set_constant_cam_intrinsics(camera_id)
+        for point_id in rec.points3D:
+            cfg.add_variable_point(point_id)
+        for point_id in corner_ids:
+            cfg.add_constant_point(point_id)
+        summary = pycolmap.create_default_bundle_adjuster(
+            robust_ba_options(threads, loss_scale_px), cfg, work).solve()
+        for image_id in rec.reg_image_ids():
+            frame_id = rec.image(image_id).frame_id
+            rec.frame(frame_id).rig_from_world = work.frame(frame_id).rig_from_world
+        for point_id in rec.points3D:
+            rec.point3D(point_id).xyz = work.point3D(point_id).xyz
+        feat = _feature_residuals(rec)
+        mark = marker_residuals(rec, observations, corners_mm)
+        f_rms = float(np.sqrt(np.mean(np.minimum(feat, 4.0) ** 2))) if len(feat) else 1.0
+        m_rms = float(np.sqrt(np.mean(np.minimum(mark, 4.0) ** 2))) if len(mark) else 1.0
+        history.append({"weight": weight, "feature_rms_px": round(f_rms, 4),
+                        "corner_rms_px": round(m_rms, 4),
+                        "usable": bool(summary.is_solution_usable())})
+        weight = int(np.clip(round((f_rms / max(m_rms, 1e-3)) ** 2), 1, max_weight))
+    return {"rounds": len(history), "corner_points": len(corner_ids), "history": history,
+            "corner_rms_px": history[-1]["corner_rms_px"],
+            "feature_rms_px": history[-1]["feature_rms_px"]}
+
+
 def reprojection_at_pose(rec: pycolmap.Reconstruction, name: str, pose: MarkerPose
                          ) -> float | None:
     """Median reprojection error (px) of the registered image ``name``'s triangulated

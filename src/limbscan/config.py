@@ -180,12 +180,18 @@ class SfmConfig:
     look-alike matches, but on the ci synth scans it cost registered frames)."""
     max_pair_angle_deg: float = 60.0
     """poses matcher: only pair cameras whose viewing directions differ by less than this."""
-    anchor_to_markers: bool = True
-    """After mapping and alignment, hold every frame with a reliable marker-map pose at
-    that pose and bundle-adjust the points and the other frames (the marker map's poses
-    are the more accurate on the synthetic scans; off: the feature-only model)."""
+    refine: Literal["markers", "anchor", "features"] = "markers"
+    """After mapping and alignment to the marker frame: ``markers`` bundle-adjusts every
+    pose and point together with the marker corners each frame saw (the map's corners
+    held, weighted against the features by their residuals); ``anchor`` holds every
+    frame with a reliable marker-map pose at that pose and adjusts the rest;
+    ``features`` keeps the feature-only model."""
+    corner_max_weight: int = 64
+    """refine: markers: the most one corner observation may weigh against one feature
+    observation."""
     anchor_min_tags: int = 1
-    """Frames whose marker pose rests on fewer tags are refined by features instead."""
+    """refine: anchor: frames whose marker pose rests on fewer tags are refined by
+    features instead."""
     anchor_max_rms_px: float = 1.0
     """Frames whose marker-map reprojection RMS exceeds this are refined by features."""
     anchor_max_disagreement_mm: float = 5.0

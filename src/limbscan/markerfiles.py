@@ -1,4 +1,4 @@
-"""Reading stage C's outputs: ``03_markers/map.json`` and ``03_markers/cameras.json``.
+"""Reading stage C's outputs: ``03_markers/map.json``, ``cameras.json`` and ``observations.json``.
 
 Stage B (the masks' prior) and stage D (anchoring and alignment) read them; stage C
 (:mod:`limbscan.stages.markers`) writes them.
@@ -55,3 +55,12 @@ def load_marker_corners(path: Path) -> tuple[float, dict[int, np.ndarray]]:
     corners = {int(k): np.asarray(v["corners_mm"], np.float64).reshape(4, 3)
                for k, v in markers.items()}
     return float(data["size_mm"]), corners
+
+
+def load_marker_observations(path: Path) -> dict[str, dict[int, np.ndarray]]:
+    """Read ``03_markers/observations.json``: frame name -> tag id -> 4x2 corners (pinhole
+    pixels, OpenCV convention, ArUco order) that the marker map was solved from."""
+    data = read_json(path)
+    frames = data.get("frames", {}) if isinstance(data, dict) else {}
+    return {name: {int(i): np.asarray(v["corners_px"], np.float64).reshape(4, 2)
+                   for i, v in tags.items()} for name, tags in frames.items()}

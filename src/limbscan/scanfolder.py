@@ -4,7 +4,7 @@ Layout (``<work>/``)::
 
     01_frames/   images/frame_XXXXXX.png, camera.json, report.json, sharpness.png
     02_masks/    masks/frame_XXXXXX.png, report.json, contact_sheet.jpg
-    03_markers/  map.json, cameras.json, report.json, map.png
+    03_markers/  map.json, cameras.json, observations.json, report.json, map.png
     04_sfm/      database.db, model/ + model_txt/ (COLMAP model, marker frame, mm), images/, masks/,
                  report.json
     05_dense/    points.ply, mesh.ply, report.json, previews/
@@ -187,6 +187,10 @@ class ScanFolder:
     @property
     def marker_cameras(self) -> Path:
         return self.stage_dir("markers") / "cameras.json"
+
+    @property
+    def marker_observations(self) -> Path:
+        return self.stage_dir("markers") / "observations.json"
 
     @property
     def markers_report(self) -> Path:

@@ -156,6 +156,7 @@ def map_markers(scan: ScanFolder, config: PipelineConfig, scan_input: ScanInput)
     free_sides = aruco.free_side_lengths(m, usable, K)
     write_json(scan.marker_map, map_json(m))
     write_json(scan.marker_cameras, cameras_json(m, sol, usable, sigmas))
+    write_json(scan.marker_observations, observations_json(m, sol, usable, sigmas))
     report = build_report(m, sol, frames, observations, detection_rejects, free_sides, spec.dictionary,
                           str(camera_path))
     report["outline_dilation"] = dilation_report
@@ -189,6 +190,23 @@ def cameras_json(m: aruco.MarkerMap, sol: aruco.MapSolution,
                         "rms_px": round(sol.residuals.frame_rms(name), 4),
                         "edge_sigma_px": round(float(np.median([sigmas[name][i] for i in observations[name]
                                                                 if i in sigmas.get(name, {})] or [0.0])), 4)}
+    return {"frames": frames}
+
+
+def observations_json(m: aruco.MarkerMap, sol: aruco.MapSolution,
+                      observations: dict[str, aruco.FrameObservations],
+                      sigmas: dict[str, dict[int, float]]) -> dict[str, Any]:
+    """The corner observations the map was solved from (pinhole pixels of the frames' K,
+    OpenCV convention, outline dilation removed), per posed frame and tag, with the
+    corners' standard error: stage D adds them to its bundle adjustment."""
+    frames: dict[str, Any] = {}
+    for name in sorted(m.cameras):
+        tags = {str(i): {"corners_px": np.asarray(c, np.float64).round(4).tolist(),
+                         "sigma_px": round(float(sigmas.get(name, {}).get(i, 0.0)), 4)}
+                for i, c in sorted(observations[name].items())
+                if i in m.tags and (name, i) in sol.residuals.per_observation}
+        if tags:
+            frames[name] = tags
     return {"frames": frames}
 
 

@@ -21,6 +21,7 @@ from pathlib import Path
 from typing import Any
 
 import cv2
+import numpy as np
 import pycolmap
 
 from limbscan import colmap_sfm as cs
@@ -28,7 +29,12 @@ from limbscan.config import PipelineConfig, SfmConfig, to_dict
 from limbscan.errors import ConfigError, InputError, StageError
 from limbscan.fileio import write_json
 from limbscan.inputs import CameraIntrinsics, ScanInput
-from limbscan.markerfiles import MarkerPose, load_marker_poses
+from limbscan.markerfiles import (
+    MarkerPose,
+    load_marker_corners,
+    load_marker_observations,
+    load_marker_poses,
+)
 from limbscan.scanfolder import ScanFolder
 from limbscan.stages.masks import export_masks_colmap
 
@@ -134,7 +140,12 @@ def reconstruct_sparse(scan: ScanFolder, config: PipelineConfig, scan_input: Sca
             scan, cfg, threads, database, poses, ids, len(names), timings)
 
     anchor: dict[str, Any] = {"frames_fixed": 0}
-    if cfg.anchor_to_markers:
+    joint: dict[str, Any] = {}
+    if cfg.refine == "markers":
+        t = time.perf_counter()
+        joint = _adjust_with_markers(scan, cfg, rec, poses, threads)
+        timings["adjust_s"] = time.perf_counter() - t
+    elif cfg.refine == "anchor":
         t = time.perf_counter()
         disagreement = cs.centre_residuals(rec, poses)
         trusted = {n for n, p in poses.items()
@@ -182,6 +193,7 @@ def reconstruct_sparse(scan: ScanFolder, config: PipelineConfig, scan_input: Sca
         **cs.model_stats(rec),
         "alignment": alignment.summary(),
         "anchor": anchor,
+        "marker_adjustment": joint,
         "camera": {"model": "PINHOLE", "width": pinhole.width, "height": pinhole.height,
                    "opencv": {"fx": pinhole.fx, "fy": pinhole.fy, "cx": pinhole.cx,
                               "cy": pinhole.cy},
@@ -204,6 +216,31 @@ def reconstruct_sparse(scan: ScanFolder, config: PipelineConfig, scan_input: Sca
         "alignment_residual_max_mm": report["alignment"]["residual_max_mm"],
         "scale": alignment.scale,
     }
+
+
+def _adjust_with_markers(scan: ScanFolder, cfg: SfmConfig, rec: pycolmap.Reconstruction,
+                         poses: dict[str, MarkerPose], threads: int) -> dict[str, Any]:
+    """Bundle adjustment of the features together with stage C's marker corners."""
+    if not scan.marker_observations.is_file():
+        raise StageError(STAGE, f"no marker observations ({scan.marker_observations})",
+                         "re-run the markers stage (--from markers)")
+    observations = load_marker_observations(scan.marker_observations)
+    _, corners = load_marker_corners(scan.marker_map)
+    before = cs.marker_residuals(rec, observations, corners)
+    joint = cs.adjust_with_markers(rec, observations, corners, threads,
+                                   max_weight=cfg.corner_max_weight)
+    cs.drop_weak_images(rec)
+    residuals = list(cs.centre_residuals(rec, poses).values()) or [0.0]
+    joint.update(corner_rms_before_px=(round(float(np.sqrt(np.mean(before ** 2))), 4)
+                                       if len(before) else None),
+                 centre_to_marker_pose_median_mm=round(float(np.median(residuals)), 4),
+                 centre_to_marker_pose_max_mm=round(float(np.max(residuals)), 4))
+    log.info("sfm: adjusted with %d marker corners (weight %d): corner RMS %.3f px, "
+             "feature RMS %.3f px; camera centres within %.3f mm (median) of the marker-map poses",
+             joint.get("corner_points", 0), joint["history"][-1]["weight"] if joint.get("history")
+             else 0, joint.get("corner_rms_px", float("nan")), joint.get("feature_rms_px", float("nan")),
+             joint["centre_to_marker_pose_median_mm"])
+    return joint
 
 
 def _num_verified_pairs(database: Path) -> int:
