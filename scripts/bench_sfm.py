@@ -1,21 +1,25 @@
 #!/usr/bin/env python3
 """Benchmark of stage D `sfm`: time and accuracy, exhaustive vs pose-based matching.
 
-For each synthetic scan it builds the stage's inputs from the ground truth, so the
-figures are the sfm stage's own: ``n`` frames evenly spread over the rendered ones
-(decoded from ``video.mp4`` with PyAV, or the stills), the ground-truth object masks
-(all-white masks for frames without one), and the ground-truth cameras perturbed by
-~0.3 mm / 0.05 deg as a stand-in for the marker map (03_markers/cameras.json). Then
-it runs the stage once per matcher on identical inputs and compares the model with
-the ground truth: registered fraction, camera-centre error (median/max), scale
-error, distance of the sparse limb points to ``ground_truth/limb.ply``.
+For each synthetic scan it prepares the stage's inputs once, then runs the stage once
+per matcher on identical inputs and compares the model with the ground truth:
+registered fraction, camera-centre error (median/max), scale error, distance of the
+sparse limb points to ``ground_truth/limb.ply``. The inputs (``--inputs``):
+
+* ``pipeline`` (default): stages A-C (frames, markers, masks) run as ``limbscan run``
+  runs them, so the figures are the pipeline's;
+* ``truth``: ``n`` frames evenly spread over the rendered ones (decoded from
+  ``video.mp4`` with PyAV, or the stills), the ground-truth object masks, and the
+  ground-truth cameras perturbed by ~0.3 mm / 0.05 deg as a stand-in for the marker map;
+  there are no marker corners, so the stage keeps the feature-only model
+  (``sfm.refine: features``).
 
 Scans come from ``limbscan synth`` (cached in /tmp/limbscan-cache/<phantom>-<preset>-<seed>/;
 rendered if absent) or, with ``--test-scene``, from the small ray-cast scene of
 tests/test_sfm_scene.py (when synth is unavailable).
 
     .venv/bin/python scripts/bench_sfm.py --phantoms tt-conical --preset ci
-    .venv/bin/python scripts/bench_sfm.py --preset video --frames 150
+    .venv/bin/python scripts/bench_sfm.py --preset video --phantoms tt-conical --threads 2
     .venv/bin/python scripts/bench_sfm.py --test-scene --frames 60
 
 Writes ``<out>/sfm.json`` and ``<out>/sfm.md`` (default out: bench/sfm).
@@ -38,6 +42,7 @@ ROOT = Path(__file__).resolve().parents[1]
 REAL_LIMB = ROOT.parent / "shared" / "data" / "limbs" / "tt_scan_ampscan.stl"
 PHANTOMS = ["tt-conical", "tt-cylindrical", "tf-aqua", "tf-ischial", f"mesh:{REAL_LIMB}"]
 CACHE = Path("/tmp/limbscan-cache")
+"""Where rendered scans are cached (``--cache``)."""
 TARGETS = {"registered_fraction": 0.95, "centre_error_median_mm": 0.3, "centre_error_max_mm": 1.5,
            "scale_error_pct": 0.05, "limb_point_distance_median_mm": 0.2}
 
@@ -135,6 +140,17 @@ def prepare_from_synth(scan_dir: Path, n_frames: int, work: Path, seed: int) -> 
     h, w = next(iter(images.values())).shape[:2]
     (scan.frames_camera).write_text(json.dumps(cam.scaled(w, h).to_yaml_dict()))
     scan.marker_cameras.write_text(json.dumps({"frames": frames}))
+    return scan_dir / "ground_truth"
+
+
+def prepare_with_pipeline(scan_dir: Path, work: Path, preset: str) -> Path:
+    """Run stages A-C (frames, markers, masks) on ``scan_dir`` into ``work`` as ``limbscan
+    run`` does; return the scan's ground-truth folder."""
+    from limbscan.cli import main as cli
+
+    code = cli(["run", str(scan_dir), "--work", str(work), "--preset", preset, "--to", "masks"])
+    if code != 0:
+        raise SystemExit(f"limbscan run --to masks on {scan_dir} failed with exit code {code}")
     return scan_dir / "ground_truth"
 
 
@@ -238,6 +254,9 @@ def main() -> int:
     ap.add_argument("--matchers", nargs="+", default=["exhaustive", "poses"])
     ap.add_argument("--test-scene", action="store_true",
                     help="use the tests' ray-cast scene instead of `limbscan synth` scans")
+    ap.add_argument("--inputs", choices=["pipeline", "truth"], default="pipeline",
+                    help="stages A-C as the pipeline runs them, or built from the ground truth")
+    ap.add_argument("--cache", type=Path, default=CACHE, help="rendered scans (reused)")
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE",
                     help="sfm config overrides, e.g. sift_peak_threshold=0.003 (YAML values)")
@@ -246,6 +265,10 @@ def main() -> int:
     import yaml
 
     extra = {k: yaml.safe_load(v) for k, v in (item.split("=", 1) for item in args.set)}
+    if args.inputs == "truth" or args.test_scene:
+        extra.setdefault("refine", "features")  # no marker corners to adjust with
+    global CACHE
+    CACHE = args.cache
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
 
     from limbscan.config import load_preset
@@ -269,10 +292,13 @@ def main() -> int:
             src_work, inp = prep_root / "scene" / "work", prep_root / "scene" / "scan"
         else:
             scan_dir = synth_scan(phantom, args.preset, args.seed)
-            src_work, inp = prep_root / "from-synth", scan_dir
-            if src_work.exists():
-                shutil.rmtree(src_work)
-            truth = prepare_from_synth(scan_dir, n_frames, src_work, args.seed)
+            src_work, inp = prep_root / f"from-{args.inputs}", scan_dir
+            if args.inputs == "truth":
+                if src_work.exists():
+                    shutil.rmtree(src_work)
+                truth = prepare_from_synth(scan_dir, n_frames, src_work, args.seed)
+            else:  # the runner skips the stages already done
+                truth = prepare_with_pipeline(scan_dir, src_work, preset)
         shutil.copytree(src_work, prepared, symlinks=True)
         (prepared / "input.json").write_text(json.dumps({"input": str(inp)}))
         log.info("%s: inputs ready in %.0f s", name, time.perf_counter() - t0)
