@@ -3,11 +3,14 @@ frames:
   target_frames: 40
   min_frames: 12
   score_width: 320
+  window_s: 0.3            # the ci camera turns ~150 deg/s: a 1 s window spans half a ring
+                           # and its median threshold dropped runs of sharp frames (60-100 deg gaps)
 sfm:
   max_image_size: 960
   max_num_features: 4096
   matcher: exhaustive      # ~40 frames: exhaustive registers every frame here, poses does not
 dense:
   max_image_size: 960
-  num_views: 24
+  num_views: 40            # every kept frame gets depth maps
+  pairs_per_view: 4
   voxel_mm: 1.0
