@@ -13,4 +13,5 @@ dense:
   max_image_size: 960
   num_views: 40            # every kept frame gets depth maps
   pairs_per_view: 4
+  pair_angle_max_deg: 45   # ~12 frames a ring: 30 deg left the back of tf-ischial without a pair
   voxel_mm: 1.0

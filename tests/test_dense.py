@@ -120,6 +120,14 @@ def test_references_and_pairs(views: list[View]) -> None:
     assert len(pairs) >= 20
     for p in pairs:
         assert 6.0 <= p.angle_deg <= 30.0 and p.ref != p.src
+    # wider pairs, four partners: distinct, and more of them
+    wide = select_pairs(views, refs, target, (6.0, 45.0), per_ref=4)
+    partners: dict[int, list[int]] = {}
+    for p in wide:
+        assert 6.0 <= p.angle_deg <= 45.0 and p.ref != p.src
+        partners.setdefault(p.ref, []).append(p.src)
+    assert all(len(set(s)) == len(s) <= 4 for s in partners.values())
+    assert len(wide) > len(pairs)
 
 
 # ------------------------------------------------------------------ built-in backend

@@ -221,6 +221,9 @@ class DenseConfig:
     """TSDF voxel size (mm)."""
     pairs_per_view: int = 2
     """Built-in backend: stereo partners per reference view (one depth map each)."""
+    pair_angle_max_deg: float = 30.0
+    """Built-in backend: the widest triangulation angle (at the object centre) of a stereo
+    pair; sparse frame sets (the ci preset) need wider pairs to see every side."""
     carve_views: int = 60
     """Built-in backend: views whose masks carve the silhouette hull."""
     carve_votes: int = 2

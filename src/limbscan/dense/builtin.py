@@ -53,6 +53,7 @@ class BuiltinParams:
     max_image_size: int = 960
     num_views: int = 40
     pairs_per_view: int = 2
+    pair_angle_max_deg: float = 30.0
     carve_views: int = 60
     carve_votes: int = 2
     """Views that must put a point outside their mask to carve it (2: one wrong mask,
@@ -169,10 +170,12 @@ def compute_depths(views: list[View], p: BuiltinParams) -> DepthStage:
     t1 = time.perf_counter()
     target = 0.5 * (box0.lo + box0.hi)
     refs = select_references(usable, p.num_views, target)
-    pairs = select_pairs(usable, refs, target, per_ref=p.pairs_per_view)
+    pairs = select_pairs(usable, refs, target, (6.0, p.pair_angle_max_deg),
+                         per_ref=p.pairs_per_view)
     if not pairs:
         raise StageError("dense", f"no stereo pairs among {len(usable)} views",
-                         "the views need neighbours 6-30 degrees apart around the limb")
+                         f"the views need neighbours 6-{p.pair_angle_max_deg:g} degrees apart around "
+                         "the limb")
     depths: list[DepthMap] = []
     for pair in progress(pairs, "depth maps"):
         ref = usable[pair.ref]

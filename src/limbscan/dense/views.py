@@ -143,16 +143,14 @@ def select_pairs(views: list[View], refs: list[int], target: FloatArray,
         cands = np.flatnonzero(ok)
         if len(cands) == 0:
             continue
-        order = cands[np.argsort(score[cands])]
-        taken: list[int] = []
-        for c in order:
-            # A second partner must lie on the other side of the reference.
-            if taken and np.sign(base_cam[c, 0]) == np.sign(base_cam[taken[0], 0]):
-                continue
-            taken.append(int(c))
-            pairs.append(StereoPair(r, int(c), float(ang[c])))
-            if len(taken) >= per_ref:
-                break
+        order = [int(c) for c in cands[np.argsort(score[cands])]]
+        # the best partner, then the best on the other side of the reference (when there is
+        # one), then the next best on either side
+        side = np.sign(base_cam[order[0], 0])
+        taken = [order[0], *[c for c in order[1:] if np.sign(base_cam[c, 0]) != side][:1]]
+        taken += [c for c in order if c not in taken][:max(0, per_ref - len(taken))]
+        for c in taken[:per_ref]:
+            pairs.append(StereoPair(r, c, float(ang[c])))
     return pairs
 
 

@@ -34,7 +34,8 @@ log = logging.getLogger(__name__)
 
 def builtin_params(cfg: DenseConfig) -> BuiltinParams:
     return BuiltinParams(max_image_size=cfg.max_image_size, num_views=cfg.num_views,
-                         pairs_per_view=cfg.pairs_per_view, carve_views=cfg.carve_views,
+                         pairs_per_view=cfg.pairs_per_view,
+                         pair_angle_max_deg=cfg.pair_angle_max_deg, carve_views=cfg.carve_views,
                          carve_votes=cfg.carve_votes,
                          voxel_mm=cfg.voxel_mm, band_in_mm=cfg.band_mm,
                          silhouette_margin_px=cfg.silhouette_margin_px, z_min_mm=cfg.z_min_mm)
