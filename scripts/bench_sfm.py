@@ -245,6 +245,7 @@ def markdown(results: list[dict[str, Any]]) -> str:
 
 
 def main() -> int:
+    global CACHE
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--phantoms", nargs="+", default=PHANTOMS)
     ap.add_argument("--preset", default="ci", help="synth preset, and the pipeline preset used")
@@ -267,7 +268,6 @@ def main() -> int:
     extra = {k: yaml.safe_load(v) for k, v in (item.split("=", 1) for item in args.set)}
     if args.inputs == "truth" or args.test_scene:
         extra.setdefault("refine", "features")  # no marker corners to adjust with
-    global CACHE
     CACHE = args.cache
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
 
