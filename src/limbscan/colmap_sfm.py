@@ -14,6 +14,9 @@ over pycolmap's options objects:
   mapping strategies tried in turn;
 * :func:`align_to_markers` – a RANSAC Sim3 from the SfM frame to the marker frame
   over the camera centres, applied with ``Reconstruction.transform``.
+* :func:`adjust_with_markers` – bundle adjustment of the aligned model together with the
+  marker corners (constant points, inverse-variance weighted against the features);
+  :func:`anchor_to_marker_poses` – the alternative that holds frames at their marker poses.
 
 Pixel conventions: limbscan's intrinsics are OpenCV's (pixel centres at integer
 coordinates); COLMAP puts the image corner at (0, 0), so its principal point is
