@@ -504,21 +504,32 @@ def anchor_to_marker_poses(rec: pycolmap.Reconstruction, poses: dict[str, Marker
             "usable": bool(summary.is_solution_usable())}
 
 
+def _triangulated(rec: pycolmap.Reconstruction, image: pycolmap.Image
+                  ) -> tuple[np.ndarray, np.ndarray]:
+    """The image's triangulated observations: keypoints (N x 2, COLMAP pixels) and their
+    3D points (N x 3)."""
+    obs = [(p.xy, rec.points3D[p.point3D_id].xyz) for p in image.points2D if p.has_point3D()]
+    return (np.array([o[0] for o in obs], np.float64).reshape(-1, 2),
+            np.array([o[1] for o in obs], np.float64).reshape(-1, 3))
+
+
+def _pixel_errors(camera: pycolmap.Camera, R: np.ndarray, t: np.ndarray, X: np.ndarray,
+                  xy: np.ndarray) -> np.ndarray:
+    """Distances (px) from the projections of world points ``X`` (N x 3) by a camera at
+    x_cam = R X + t to their observations ``xy`` (N x 2, COLMAP pixels)."""
+    uv = np.asarray(camera.img_from_cam(X @ R.T + t))
+    return np.asarray(np.linalg.norm(uv[:, :2] - xy, axis=1))
+
+
 def _feature_residuals(rec: pycolmap.Reconstruction) -> np.ndarray:
     """Reprojection errors (px) of every triangulated observation."""
     errors = []
     for image in rec.images.values():
         if not image.has_pose:
             continue
-        obs = [(p.xy, rec.points3D[p.point3D_id].xyz) for p in image.points2D
-               if p.has_point3D()]
-        if not obs:
-            continue
-        xy = np.array([o[0] for o in obs], np.float64)
-        X = np.array([o[1] for o in obs], np.float64)
+        xy, X = _triangulated(rec, image)
         T = image.cam_from_world().matrix()
-        uv = np.asarray(rec.cameras[image.camera_id].img_from_cam(X @ T[:, :3].T + T[:, 3]))
-        errors.append(np.linalg.norm(uv[:, :2] - xy, axis=1))
+        errors.append(_pixel_errors(rec.cameras[image.camera_id], T[:, :3], T[:, 3], X, xy))
     return np.concatenate(errors) if errors else np.zeros(0)
 
 
@@ -533,10 +544,8 @@ def marker_residuals(rec: pycolmap.Reconstruction, observations: dict[str, dict[
             continue
         T = image.cam_from_world().matrix()
         cam = rec.cameras[image.camera_id]
-        for tag, xy in tags.items():
-            if tag in corners_mm:
-                uv = np.asarray(cam.img_from_cam(corners_mm[tag] @ T[:, :3].T + T[:, 3]))
-                errors.append(np.linalg.norm(uv[:, :2] - (xy + 0.5), axis=1))
+        errors += [_pixel_errors(cam, T[:, :3], T[:, 3], corners_mm[tag], xy + 0.5)
+                   for tag, xy in tags.items() if tag in corners_mm]
     return np.concatenate(errors) if errors else np.zeros(0)
 
 
@@ -585,7 +594,8 @@ def adjust_with_markers(rec: pycolmap.Reconstruction, observations: dict[str, di
         work = pycolmap.Reconstruction(rec)
         corner_ids = _add_marker_corners(work, observations, corners_mm, weight)
         if not corner_ids:
-            return {"rounds": 0, "corner_points": 0}
+            return {"rounds": 0, "corner_points": 0, "history": [], "corner_rms_px": None,
+                    "feature_rms_px": None}
         cfg = pycolmap.BundleAdjustmentConfig()
         for image_id in work.reg_image_ids():
             cfg.add_image(image_id)
@@ -622,13 +632,10 @@ def reprojection_at_pose(rec: pycolmap.Reconstruction, name: str, pose: MarkerPo
     image = next((im for im in rec.images.values() if im.name == name and im.has_pose), None)
     if image is None:
         return None
-    obs = [(p.xy, rec.points3D[p.point3D_id].xyz) for p in image.points2D if p.has_point3D()]
-    if not obs:
+    xy, X = _triangulated(rec, image)
+    if not len(xy):
         return None
-    xy = np.array([o[0] for o in obs], np.float64)
-    X = np.array([o[1] for o in obs], np.float64)
-    uv = rec.cameras[image.camera_id].img_from_cam(X @ pose.R.T + pose.t)
-    return float(np.median(np.linalg.norm(np.asarray(uv)[:, :2] - xy, axis=1)))
+    return float(np.median(_pixel_errors(rec.cameras[image.camera_id], pose.R, pose.t, X, xy)))
 
 
 def deregister_images(rec: pycolmap.Reconstruction, names: Sequence[str]) -> None:

@@ -1,7 +1,7 @@
 """Reading stage C's outputs: ``03_markers/map.json``, ``cameras.json`` and ``observations.json``.
 
-Stage B (the masks' prior) and stage D (anchoring and alignment) read them; stage C
-(:mod:`limbscan.stages.markers`) writes them.
+Stage B (the masks' prior) and stage D (alignment, and the adjustment with the corners
+or anchoring) read them; stage C (:mod:`limbscan.stages.markers`) writes them.
 """
 
 from __future__ import annotations

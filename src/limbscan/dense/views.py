@@ -148,7 +148,7 @@ def select_pairs(views: list[View], refs: list[int], target: FloatArray,
         # one), then the next best on either side
         side = np.sign(base_cam[order[0], 0])
         taken = [order[0], *[c for c in order[1:] if np.sign(base_cam[c, 0]) != side][:1]]
-        taken += [c for c in order if c not in taken][:max(0, per_ref - len(taken))]
+        taken += [c for c in order if c not in taken]
         for c in taken[:per_ref]:
             pairs.append(StereoPair(r, c, float(ang[c])))
     return pairs

@@ -237,11 +237,15 @@ def _adjust_with_markers(scan: ScanFolder, cfg: SfmConfig, rec: pycolmap.Reconst
                                        if len(before) else None),
                  centre_to_marker_pose_median_mm=round(float(np.median(residuals)), 4),
                  centre_to_marker_pose_max_mm=round(float(np.max(residuals)), 4))
-    log.info("sfm: adjusted with %d marker corners (weight %d): corner RMS %.3f px, "
-             "feature RMS %.3f px; camera centres within %.3f mm (median) of the marker-map poses",
-             joint.get("corner_points", 0), joint["history"][-1]["weight"] if joint.get("history")
-             else 0, joint.get("corner_rms_px", float("nan")), joint.get("feature_rms_px", float("nan")),
-             joint["centre_to_marker_pose_median_mm"])
+    if not joint["corner_points"]:
+        log.warning("sfm: no marker corner is seen by two registered frames; the model is "
+                    "left as aligned")
+    else:
+        log.info("sfm: adjusted with %d marker corners (weight %d): corner RMS %.3f px, "
+                 "feature RMS %.3f px; camera centres within %.3f mm (median) of the "
+                 "marker-map poses", joint["corner_points"], joint["history"][-1]["weight"],
+                 joint["corner_rms_px"], joint["feature_rms_px"],
+                 joint["centre_to_marker_pose_median_mm"])
     return joint
 
 
