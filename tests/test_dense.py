@@ -170,6 +170,30 @@ def test_ray_normal_cos_of_planes() -> None:
     assert ray_normal_cos(holed, K, 2)[48, 64] == 0.0
 
 
+def test_consistency_neighbours_skip_the_reverse_pair() -> None:
+    from limbscan.dense.builtin import consistency_neighbours
+    from limbscan.dense.stereo import DepthMap
+
+    def cam(az_deg: float) -> tuple[np.ndarray, np.ndarray]:
+        # a camera 500 mm from the origin at azimuth az, looking at the origin
+        c = 500.0 * np.array([np.cos(np.radians(az_deg)), np.sin(np.radians(az_deg)), 0.0])
+        z = -c / np.linalg.norm(c)
+        x = np.cross([0.0, 0.0, 1.0], z)
+        x /= np.linalg.norm(x)
+        R = np.stack([x, np.cross(z, x), z])
+        return R, -R @ c
+
+    az = {"a": 0.0, "b": 10.0, "c": 20.0, "d": 60.0}
+    pairs = [("a", "b"), ("b", "a"), ("a", "c"), ("c", "a"), ("b", "c"), ("d", "c")]
+    depths = [DepthMap(ref, np.zeros((4, 4), np.float32), np.eye(3), *cam(az[ref]), source=src)
+              for ref, src in pairs]
+    neigh = consistency_neighbours(depths, np.zeros(3), 3)
+    # a<-b is never confirmed by b<-a (the same match), but by the other maps of a and b
+    assert 1 not in neigh[0] and set(neigh[0]) == {2, 4, 3}
+    assert 0 not in neigh[1] and 2 not in neigh[3]
+    assert all(i not in n for i, n in enumerate(neigh))
+
+
 def test_spread_fills_and_smooths() -> None:
     from limbscan.dense.fusion import spread
 

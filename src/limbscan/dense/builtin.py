@@ -82,7 +82,7 @@ class BuiltinParams:
     silhouette_support: int = 0
     consistency_abs_mm: float = 1.0
     consistency_rel: float = 0.004
-    consistency_neighbours: int = 6
+    consistency_neighbours: int = 10
     stereo: StereoParams = field(default_factory=StereoParams)
 
 
@@ -133,6 +133,23 @@ class DepthStage:
     depths: list[DepthMap]
     times: dict[str, float]
     t0: float
+
+
+def consistency_neighbours(depths: list[DepthMap], target: FloatArray, k: int) -> list[list[int]]:
+    """Per depth map, the ``k`` maps whose cameras look at ``target`` from the nearest
+    directions; never the map of the same two images matched the other way round, whose
+    errors are the same mismatch and would confirm each other."""
+    centres = np.array([d.center for d in depths])
+    dirs = target[None, :] - centres
+    dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
+    pairs = [frozenset((d.name, d.source)) for d in depths]
+    neigh = []
+    for i in range(len(depths)):
+        cos = dirs @ dirs[i]
+        cos[i] = -2.0
+        order = [int(j) for j in np.argsort(-cos) if j != i and pairs[j] != pairs[i]]
+        neigh.append(order[:k])
+    return neigh
 
 
 def reconstruct(views: list[View], params: BuiltinParams | None = None) -> DenseResult:
@@ -207,14 +224,7 @@ def fuse_depths(st: DepthStage, p: BuiltinParams) -> DenseResult:
     # ---- geometric consistency
     t2 = time.perf_counter()
     if depths:
-        centres = np.array([d.center for d in depths])
-        dirs = target[None, :] - centres
-        dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
-        neigh = []
-        for i in range(len(depths)):
-            cos = dirs @ dirs[i]
-            cos[i] = -2.0
-            neigh.append([int(j) for j in np.argsort(-cos)[: p.consistency_neighbours]])
+        neigh = consistency_neighbours(depths, target, p.consistency_neighbours)
         depths, kept = consistency_filter(depths, neigh, p.min_agree, p.consistency_abs_mm,
                                           p.consistency_rel)
     else:

@@ -51,6 +51,6 @@ def consistency_filter(depths: list[DepthMap], neighbours: list[list[int]], min_
         new.reshape(-1)[idx[good]] = dm.depth.reshape(-1)[idx[good]]
         support = np.zeros(dm.depth.shape, np.uint8)
         support.reshape(-1)[idx] = np.minimum(agree, 255).astype(np.uint8)
-        out.append(DepthMap(dm.name, new, dm.K, dm.R, dm.t, dm.image, support, dm.cos))
+        out.append(DepthMap(dm.name, new, dm.K, dm.R, dm.t, dm.image, support, dm.cos, dm.source))
         kept.append(int(good.sum()))
     return out, kept

@@ -35,6 +35,8 @@ class DepthMap:
     cos: NDArray[np.float32] | None = None
     """Per pixel, |cos| of the angle between the viewing ray and the surface normal
     (estimated from the depth map); the fusion weighs each depth by it."""
+    source: str = ""
+    """Name of the stereo partner the depths were matched against."""
 
     @property
     def size(self) -> tuple[int, int]:
@@ -256,4 +258,4 @@ def compute_depth(ref: View, src: View, depth_range: tuple[float, float],
     R_r = np.asarray(R1, dtype=np.float64) @ ref.R
     t_r = np.asarray(R1, dtype=np.float64) @ ref.t
     cos = ray_normal_cos(depth, K_r, params.normal_px)
-    return DepthMap(ref.name, depth, K_r, R_r, t_r, left, cos=cos)
+    return DepthMap(ref.name, depth, K_r, R_r, t_r, left, cos=cos, source=src.name)
