@@ -282,8 +282,13 @@ class MeasureConfig:
 class RuntimeConfig:
     """Execution settings that never change a result (not part of stage hashes)."""
 
-    threads: int = 1
-    """Threads for OpenMP/COLMAP/Open3D work (1 is fastest on 2 shared cores)."""
+    threads: int = 0
+    """Threads for COLMAP, ffmpeg, ONNX Runtime and OpenMP work; 0: one per CPU core
+    (SIFT extraction of 134 1080p frames: 312 s on 1 thread, 176 s on 2)."""
+
+    def n_threads(self) -> int:
+        """``threads``, with 0 resolved to the machine's CPU count."""
+        return self.threads if self.threads > 0 else max(1, os.cpu_count() or 1)
 
 
 @dataclass(frozen=True)

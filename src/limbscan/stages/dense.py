@@ -118,7 +118,7 @@ def _run_openmvs(scan: ScanFolder, cfg: DenseConfig, config: PipelineConfig) -> 
     tools = find_openmvs(required=True)
     assert tools is not None  # required=True raises instead
     job = OpenMVSJob(scan.stage_dir("dense") / "openmvs", cfg.openmvs_resolution_level,
-                     cfg.openmvs_max_resolution, config.runtime.threads)
+                     cfg.openmvs_max_resolution, config.runtime.n_threads())
     t0 = time.perf_counter()
     prepare(job, scan.sfm_model_dir, scan.sfm_images_dir, scan.sfm_masks_dir)
     versions = run_openmvs(job, tools, scan.logs_dir)

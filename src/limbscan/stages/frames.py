@@ -195,7 +195,7 @@ def _extract_video(scan: ScanFolder, config: PipelineConfig, scan_input: ScanInp
     log_path = scan.tool_log("frames", "ffmpeg")
     score_size = scaled_size(info.width, info.height, cfg.score_width)
     scores: list[float] = []
-    threads = config.runtime.threads
+    threads = config.runtime.n_threads()
     try:
         for _, gray in progress(stream_frames(info, score_size, gray=True, log_path=log_path,
                                               threads=threads),

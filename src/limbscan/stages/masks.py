@@ -202,7 +202,7 @@ def load_segmenter(config: PipelineConfig) -> OnnxSegmenter | None:
     cfg = config.masks
     if cfg.backend != "onnx":
         return None
-    return OnnxSegmenter(model_path(cfg.model), cfg.input_size, config.runtime.threads)
+    return OnnxSegmenter(model_path(cfg.model), cfg.input_size, config.runtime.n_threads())
 
 
 def segment(scan: ScanFolder, config: PipelineConfig, scan_input: ScanInput) -> dict[str, Any]:

@@ -82,7 +82,7 @@ def _init_pair_ids(cfg: SfmConfig, ids: dict[str, int]) -> tuple[int, int] | Non
 def reconstruct_sparse(scan: ScanFolder, config: PipelineConfig, scan_input: ScanInput
                        ) -> dict[str, Any]:
     cfg = config.sfm
-    threads = config.runtime.threads
+    threads = config.runtime.n_threads()
     timings: dict[str, float] = {}
     t0 = time.perf_counter()
 

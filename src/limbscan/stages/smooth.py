@@ -28,7 +28,7 @@ def smooth(scan: ScanFolder, config: PipelineConfig, scan_input: ScanInput) -> d
     if "pymeshlab" not in sys.modules:
         # PyMeshLab's OpenMP reads this when it is loaded (1 thread is fastest on small
         # shared machines; OMP_WAIT_POLICY=PASSIVE is set by limbscan/__init__.py)
-        os.environ.setdefault("OMP_NUM_THREADS", str(config.runtime.threads))
+        os.environ.setdefault("OMP_NUM_THREADS", str(config.runtime.n_threads()))
     src = scan.dense_mesh
     if not src.is_file():
         raise StageError("smooth", f"the dense mesh {src} is missing",
