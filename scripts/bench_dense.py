@@ -8,6 +8,12 @@ mesh→GT distances of area-uniform surface samples give RMSE / P95 / max, and t
 symmetric Hausdorff distance is the larger of the two one-sided maxima.
 
     python scripts/bench_dense.py /tmp/limbscan-cache/tt-conical-ci-0 --preset ci --out bench.json
+
+With ``--mesh`` it reconstructs nothing and only measures a given mesh (e.g. a pipeline
+run's ``05_dense/mesh.ply``) against the scan's ground truth, at each ``--cut``:
+
+    python scripts/bench_dense.py /tmp/lb/cache/tt-conical-ci-0 \
+        --mesh /tmp/lb/work/tt-conical-ci-0/05_dense/mesh.ply --cut 2 10 25
 """
 
 from __future__ import annotations
@@ -97,13 +103,27 @@ def main() -> int:
     ap.add_argument("--num-views", type=int, default=None, help="override dense.num_views")
     ap.add_argument("--max-image-size", type=int, default=None, help="override dense.max_image_size")
     ap.add_argument("--carve-views", type=int, default=None, help="override dense.carve_views")
-    ap.add_argument("--cut", type=float, default=2.0, help="compare above this height (mm)")
+    ap.add_argument("--cut", type=float, nargs="+", default=[2.0],
+                    help="compare above this height (mm); several give one result each")
+    ap.add_argument("--mesh", type=Path, default=None,
+                    help="measure this mesh against the ground truth instead of reconstructing")
     ap.add_argument("--masks", default="object", choices=("object", "limb"),
                     help="ground-truth masks to use (the pipeline's masks cover limb + base)")
     ap.add_argument("--out", type=Path, default=None, help="JSON results file")
     ap.add_argument("--save", type=Path, default=None, help="folder for mesh.ply / points.ply")
     args = ap.parse_args()
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(message)s")
+    if args.mesh is not None:
+        mesh = trimesh.load(str(args.mesh), force="mesh")
+        gt = trimesh.load(str(args.scan / "ground_truth" / "limb.ply"), force="mesh")
+        res = {"scan": str(args.scan), "mesh": str(args.mesh), "watertight": bool(mesh.is_watertight),
+               "accuracy": {f"z>{c:g}": {k: round(v, 4) for k, v in accuracy(mesh, gt, c).items()}
+                            for c in args.cut}}
+        text = json.dumps(res, indent=2)
+        print(text)
+        if args.out:
+            args.out.write_text(text)
+        return 0
     cfg = load_preset(args.preset).dense
     params = builtin_params(cfg)
     over = {k: v for k, v in (("voxel_mm", args.voxel), ("num_views", args.num_views),
@@ -121,13 +141,13 @@ def main() -> int:
         result = reconstruct(views, params)
         wall = time.perf_counter() - t1
     gt = trimesh.load(str(args.scan / "ground_truth" / "limb.ply"), force="mesh")
-    acc = accuracy(result.mesh, gt, args.cut)
+    acc = accuracy(result.mesh, gt, args.cut[0])
     out = {"scan": str(args.scan), "preset": args.preset, "views": len(views),
            "image_size": list(views[0].size), "params": {k: getattr(params, k) for k in
                                                         ("max_image_size", "num_views", "voxel_mm",
                                                          "pairs_per_view", "carve_views")},
            "stage_wall_s": round(wall, 1), "decode_s": round(load_s, 1),
-           "peak_memory_mb": round(mem.peak_mb, 1), "cut_z_mm": args.cut,
+           "peak_memory_mb": round(mem.peak_mb, 1), "cut_z_mm": args.cut[0],
            "accuracy": {k: round(v, 4) for k, v in acc.items()},
            "watertight": bool(result.mesh.is_watertight), "report": result.report}
     out["report"].pop("pairs", None)
