@@ -61,13 +61,13 @@ def test_accuracy_against_ground_truth(run_result: tuple[Path, Path, dict[str, s
           "--no-align", "--roi-height", str(roi["height_mm"]), "--json", str(out)])
     data = json.loads(out.read_text())
     m = data["figures"]
-    # Measured on this scan: RMSE 0.39 mm, MRE -0.15 mm, VErel -0.34 %, Hausdorff 3.6 mm.
-    # RMSE is held to the dense stage's ci target, MRE and VErel to the clinical thresholds;
-    # the Hausdorff bound is a regression guard only (the clinical 1.8 mm is not met on ci yet).
-    assert m["rmse_mm"] <= 0.6
+    # Measured on this scan (2026-12-17, 2 threads): RMSE 0.16 mm, MRE 0.04 mm, VErel 0.23 %,
+    # Hausdorff 1.07 mm (1.30 mm with 1 thread: COLMAP's threads change the model slightly).
+    # RMSE is held to about twice that; MRE, VErel and Hausdorff to the clinical thresholds.
+    assert m["rmse_mm"] <= 0.35
     assert abs(m["mre_mm"]) <= 0.25
     assert abs(m["volume_error_pct"]) <= 1.0
-    assert m["hausdorff_mm"] <= 5.0
+    assert m["hausdorff_mm"] <= 1.8
     sfm = json.loads((work / "04_sfm" / "report.json").read_text())
     assert sfm["registered_fraction"] >= 0.95
 
