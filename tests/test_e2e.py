@@ -62,7 +62,7 @@ def test_accuracy_against_ground_truth(run_result: tuple[Path, Path, dict[str, s
     data = json.loads(out.read_text())
     m = data["figures"]
     # Measured on this scan (2026-12-17, 2 threads): RMSE 0.16 mm, MRE 0.04 mm, VErel 0.23 %,
-    # Hausdorff 1.07 mm (1.30 mm with 1 thread: COLMAP's threads change the model slightly).
+    # Hausdorff 1.07 mm (0.97 mm from a 1-thread SfM model: COLMAP's threads change it slightly).
     # RMSE is held to about twice that; MRE, VErel and Hausdorff to the clinical thresholds.
     assert m["rmse_mm"] <= 0.35
     assert abs(m["mre_mm"]) <= 0.25

@@ -282,7 +282,7 @@ class MeasureConfig:
 class RuntimeConfig:
     """Execution settings (not part of stage hashes). The thread count can change a result
     slightly: COLMAP's multi-threaded matching and bundle adjustment sum in another order
-    (tt-conical ci: Hausdorff 1.06 mm on 2 threads, 1.30 mm on 1)."""
+    (tt-conical ci: final Hausdorff 1.06 mm from a 2-thread SfM model, 0.97 mm from 1)."""
 
     threads: int = 0
     """Threads for COLMAP, ffmpeg, ONNX Runtime and OpenMP work; 0: one per CPU core
