@@ -440,16 +440,16 @@ def fill_holes(mask: np.ndarray) -> np.ndarray:
 
 def keep_on_base(mask: np.ndarray, base_mask: np.ndarray | None) -> np.ndarray:
     """Keep the connected components touching the base region (else the largest)."""
-    n, labels, stats, _ = cv2.connectedComponentsWithStats((mask > 0).astype(np.uint8), connectivity=8)
+    n, labels, stats, _ = cv2.connectedComponentsWithStats(mask, connectivity=8)
     if n <= 1:
         return mask
-    keep: list[int] = []
+    keep = np.zeros(n, np.uint8)
     if base_mask is not None:
-        hit = np.unique(labels[(base_mask > 0) & (mask > 0)])
-        keep = [int(i) for i in hit if i != 0]
-    if not keep:
-        keep = [int(np.argmax(stats[1:, cv2.CC_STAT_AREA])) + 1]
-    return np.where(np.isin(labels, keep), 255, 0).astype(np.uint8)
+        keep[labels[base_mask > 0]] = 255
+        keep[0] = 0
+    if not keep.any():
+        keep[int(np.argmax(stats[1:, cv2.CC_STAT_AREA])) + 1] = 255
+    return np.asarray(keep[labels])
 
 
 def _polygon_mask(shape: tuple[int, int], poly: np.ndarray | None) -> np.ndarray:
@@ -566,6 +566,27 @@ def drop_floating(mask: np.ndarray, prior: MarkerPrior, shift: tuple[int, int],
     return out
 
 
+def _sweep_reach(prior: MarkerPrior, depth_mm: float, shift: tuple[int, int],
+                 shape: tuple[int, int]) -> int:
+    """The farthest (px, rounded up, plus a margin) that sweeping by +-``depth_mm`` moves
+    a point of a crop of ``shape`` at ``shift``: a part of a mask is swept within its box
+    grown by this much, which gives the same pixels as sweeping the whole crop."""
+    h, w = shape
+    h0 = prior.plane_homography(0.0)
+    if h0 is None:
+        return max(h, w)
+    gx, gy = np.meshgrid(np.linspace(0, w - 1, 9), np.linspace(0, h - 1, 9))
+    pts = (np.column_stack([gx.ravel(), gy.ravel()]) + np.asarray(shift, np.float64)).reshape(-1, 1, 2)
+    reach = 0.0
+    for z in (depth_mm, -depth_mm):
+        hz = prior.plane_homography(z)
+        if hz is None:
+            return max(h, w)
+        moved = cv2.perspectiveTransform(pts, hz @ np.linalg.inv(h0))
+        reach = max(reach, float(np.abs(moved - pts).max()))
+    return int(np.ceil(reach)) + 3
+
+
 def add_base_sides(image: np.ndarray, mask: np.ndarray, prior: MarkerPrior, depth_mm: float,
                    shift: tuple[int, int], paper: np.ndarray | None,
                    min_contrast: float = 12.0) -> np.ndarray:
@@ -593,27 +614,34 @@ def add_base_sides(image: np.ndarray, mask: np.ndarray, prior: MarkerPrior, dept
         level = float(np.percentile(gray[paper > 0], 75))
     else:
         level = float(np.percentile(gray[mask > 0], 75))
-    n, comp = cv2.connectedComponents(band.astype(np.uint8), connectivity=8)
+    n, comp, stats, _ = cv2.connectedComponentsWithStats(band.astype(np.uint8), connectivity=8)
     out = mask.copy()
+    h, w = mask.shape
+    reach = _sweep_reach(prior, depth_mm, shift, (h, w))
     for k in range(1, n):
-        sel = comp == k
-        if np.count_nonzero(sel) < 8:
+        if stats[k, cv2.CC_STAT_AREA] < 8:
             continue
+        x, y, bw, bh = stats[k, :4]
+        bx0, by0 = max(0, x - reach), max(0, y - reach)
+        bx1, by1 = min(w, x + bw + reach), min(h, y + bh + reach)
+        box = (slice(by0, by1), slice(bx0, bx1))
+        sel = comp[box] == k
         sel_u8 = sel.astype(np.uint8) * 255
-        above = (sweep(sel_u8, prior, depth_mm, shift) > 0) & (mask > 0)
-        beyond = (sweep(sel_u8, prior, -depth_mm, shift) > 0) & (swept == 0)
+        local = (shift[0] + bx0, shift[1] + by0)
+        above = (sweep(sel_u8, prior, depth_mm, local) > 0) & (mask[box] > 0)
+        beyond = (sweep(sel_u8, prior, -depth_mm, local) > 0) & (swept[box] == 0)
         if not np.any(above):
             continue
-        med = float(np.median(gray[above]))
+        med = float(np.median(gray[box][above]))
         if np.count_nonzero(beyond) >= max(8, 0.25 * np.count_nonzero(sel)):
-            contrast = float(np.linalg.norm(np.median(lab[sel], axis=0)
-                                            - np.median(lab[beyond], axis=0)))
+            contrast = float(np.linalg.norm(np.median(lab[box][sel], axis=0)
+                                            - np.median(lab[box][beyond], axis=0)))
         else:  # the band runs out of the crop: nothing (or too little) to compare it with
             contrast = float("inf")
         log.debug("base side part %d: %d px, strip above %.0f (paper %.0f), contrast %.1f", k,
                   np.count_nonzero(sel), med, level, contrast)
         if med >= 0.8 * level and contrast >= min_contrast:
-            out[sel] = 255
+            out[box][sel] = 255
     return out
 
 
