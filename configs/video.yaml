@@ -5,6 +5,8 @@ frames:
 sfm:
   max_image_size: 1600
   matcher: poses
+  sift_first_octave: 0     # no 2x upsampling: extraction 3x faster on 1080p frames, same
+                           # camera accuracy (bench: 86-frame 1080p clip, 111 s -> 37 s)
 dense:
   max_image_size: 960
   num_views: 40

@@ -162,6 +162,7 @@ def extract_features(
     max_num_features: int,
     threads: int,
     peak_threshold: float = 0.02 / 3,
+    first_octave: int = -1,
 ) -> None:
     """SIFT on ``names`` into a new database, one shared PINHOLE camera."""
     reader = pycolmap.ImageReaderOptions()
@@ -175,6 +176,7 @@ def extract_features(
     extraction.use_gpu = False
     extraction.sift.max_num_features = max_num_features
     extraction.sift.peak_threshold = peak_threshold
+    extraction.sift.first_octave = first_octave
     pycolmap.extract_features(database, images_dir, image_names=list(names),
                               camera_mode=pycolmap.CameraMode.SINGLE, reader_options=reader,
                               extraction_options=extraction, device=pycolmap.Device.cpu)

@@ -163,6 +163,10 @@ class SfmConfig:
     sift_peak_threshold: float = 0.0066667
     """SIFT detection threshold (COLMAP's default 0.02/3; lower finds more features on
     weakly textured skin)."""
+    sift_first_octave: int = -1
+    """First octave of the SIFT scale space: -1 (COLMAP's default) doubles the image first,
+    which finds the finest features and takes most of the extraction time; 0 starts at the
+    image's own resolution (large frames have features enough)."""
     matcher: Literal["exhaustive", "poses", "sequential"] = "poses"
     """exhaustive (all pairs), poses (pairs from marker-map view overlap) or sequential."""
     pose_neighbours: int = 20

@@ -122,7 +122,7 @@ def reconstruct_sparse(scan: ScanFolder, config: PipelineConfig, scan_input: Sca
             export_masks_colmap(scan.sfm_masks_dir, Path(tmp))
             cs.extract_features(database, scan.sfm_images_dir, names, Path(tmp), pinhole,
                                 cfg.max_image_size, cfg.max_num_features, threads,
-                                cfg.sift_peak_threshold)
+                                cfg.sift_peak_threshold, cfg.sift_first_octave)
         timings["extract_s"] = time.perf_counter() - t
 
         t = time.perf_counter()
