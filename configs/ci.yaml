@@ -5,6 +5,8 @@ frames:
   score_width: 320
   window_s: 0.3            # the ci camera turns ~150 deg/s: a 1 s window spans half a ring
                            # and its median threshold dropped runs of sharp frames (60-100 deg gaps)
+markers:
+  dilation_edge: centroid  # 20-28 px markers: see README, Stage C (level: +0.12-0.17 % scale here)
 sfm:
   max_image_size: 960
   max_num_features: 4096

@@ -37,7 +37,7 @@ from scipy.spatial.transform import Rotation
 
 from limbscan import srgb
 from limbscan.cli import main as cli_main
-from limbscan.config import MarkersConfig, PipelineConfig, load_preset
+from limbscan.config import PipelineConfig, load_preset
 from limbscan.fileio import read_json, write_json, write_text
 from limbscan.inputs import ScanInput, inspect_folder
 from limbscan.runner import STAGES, Stage, run_pipeline
@@ -70,7 +70,8 @@ def linear_light_blur(img: np.ndarray, sigma: float) -> np.ndarray:
 
 
 def bench_one(folder: Path, every: int, correct_dilation: bool = True, tone: str = "linear",
-              linear_blur: float = 0.0, preset: str = "ci") -> dict[str, Any]:
+              linear_blur: float = 0.0, preset: str = "ci",
+              dilation_edge: str | None = None) -> dict[str, Any]:
     truth_m = read_json(folder / "ground_truth" / "markers.json")
     truth_c = read_json(folder / "ground_truth" / "cameras.json")
     gt_frames = {f["index"]: f for f in truth_c["frames"]}
@@ -92,8 +93,10 @@ def bench_one(folder: Path, every: int, correct_dilation: bool = True, tone: str
     work = Path(tempfile.mkdtemp(prefix="bench_markers_"))
     try:
         scan = ScanFolder(folder, work / "work")
-        markers_cfg = MarkersConfig(correct_dilation=correct_dilation,
-                                    image_tone=tone)  # type: ignore[arg-type]
+        # the preset's stage C settings (e.g. markers.dilation_edge), as the pipeline runs
+        markers_cfg = dataclasses.replace(
+            load_preset(preset).markers, correct_dilation=correct_dilation, image_tone=tone,
+            **({"dilation_edge": dilation_edge} if dilation_edge else {}))
         if every > 0:
             frames = Stage("frames", frames_stage, ("frames",))
             config = PipelineConfig(markers=markers_cfg)
@@ -165,6 +168,8 @@ def main() -> int:
                     help="markers.correct_dilation: false")
     ap.add_argument("--tone", choices=["linear", "srgb"], default="linear",
                     help="markers.image_tone")
+    ap.add_argument("--dilation-edge", choices=["level", "centroid"], default=None,
+                    help="markers.dilation_edge (default: the preset's)")
     ap.add_argument("--linear-blur", type=float, default=0.0, metavar="SIGMA",
                     help="degrade the frames: Gaussian blur of SIGMA px in linear light, "
                          "then the sRGB tone curve (as a real camera)")
@@ -180,13 +185,14 @@ def main() -> int:
                 print(f"synth {ph} failed ({code})", file=sys.stderr)
                 continue
         results[ph] = bench_one(folder, args.every, args.correct_dilation, args.tone,
-                                args.linear_blur, args.preset)
+                                args.linear_blur, args.preset, args.dilation_edge)
         print(ph, json.dumps(results[ph], indent=1))
     targets = {"corner_rms_rigid_mm": 0.05, "camera_centre_median_mm": 0.5, "scale_error_percent": 0.05,
                "rotation_median_deg": 0.1}
     write_json(args.out / "bench_markers.json", {"preset": args.preset, "seed": args.seed,
                                                  "correct_dilation": args.correct_dilation,
                                                  "image_tone": args.tone,
+                                                 "dilation_edge": args.dilation_edge or "preset",
                                                  "linear_blur_px": args.linear_blur,
                                                  "every": args.every, "targets": targets, "results": results})
     keys = ["frames_used", "tags_mapped", "corner_rms_rigid_mm", "corner_rms_direct_mm",

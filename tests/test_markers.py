@@ -15,6 +15,7 @@ import cv2
 import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
+from scipy.stats import norm
 
 from limbscan import aruco
 from limbscan.config import MarkersConfig, PipelineConfig
@@ -329,3 +330,61 @@ def test_error_intrinsics_size_mismatch(tmp_path: Path) -> None:
     scan, scan_input = make_scan(tmp_path, images, camera=cam)
     with pytest.raises(StageError, match=r"are for 1280x720 but frame frame_000000\.png is 640x360"):
         run_markers(scan, scan_input)
+
+
+def _blurred_marker(tag_id: int, cell_px: float, sigma_px: float, angle_deg: float
+                    ) -> tuple[np.ndarray, np.ndarray]:
+    """A DICT_4X4_50 marker (with a one-cell white margin, on white) rendered 8x
+    supersampled, box-filtered to pixels, blurred by a Gaussian in linear light and encoded
+    with the sRGB curve, as a camera does; and its true outer corners (px)."""
+    from limbscan import srgb
+
+    ss, cells, size = 8, 6, 160
+    d = cv2.aruco.getPredefinedDictionary(cv2.aruco.DICT_4X4_50)
+    pattern = cv2.aruco.generateImageMarker(d, tag_id, cells, borderBits=1).astype(np.float32) / 255.0
+    pattern = cv2.copyMakeBorder(pattern, 1, 1, 1, 1, cv2.BORDER_CONSTANT, value=1.0)
+    a = np.radians(angle_deg)
+    R = np.array([[np.cos(a), -np.sin(a)], [np.sin(a), np.cos(a)]])
+    centre = np.array([size / 2 + 0.37, size / 2 - 0.21])
+    # pattern cell (i, j) corner -> pixel: centre + R (cell - 4) * cell_px
+    grid = np.array([[0, 0], [8, 0], [8, 8], [0, 8]], np.float64)
+    dst = centre + (grid - 4.0) * cell_px @ R.T
+    # (pattern pixel k spans k - 0.5 .. k + 0.5; output pixel p's centre is at p * ss + (ss - 1) / 2)
+    H = cv2.getPerspectiveTransform((grid - 0.5).astype(np.float32),
+                                    (dst * ss + (ss - 1) / 2).astype(np.float32))
+    big = cv2.warpPerspective(pattern, H, (size * ss, size * ss), flags=cv2.INTER_NEAREST,
+                              borderValue=1.0)
+    lin = cv2.resize(big, (size, size), interpolation=cv2.INTER_AREA)
+    lin = cv2.GaussianBlur(lin, (0, 0), sigma_px)
+    img = srgb.to_srgb8(lin)
+    outer = centre + (np.array([[1, 1], [7, 1], [7, 7], [1, 7]], np.float64) - 4.0) * cell_px @ R.T
+    return img, outer
+
+
+@pytest.mark.parametrize("method", ["level", "centroid"])
+def test_border_dilation_measures_the_tone_curve_shift(method: str) -> None:
+    # blur sigma in linear light, then sRGB: the black square's 50 % grey level sits where
+    # the linear edge profile is at 21.4 %, 0.79 sigma into the black
+    sigma = 1.0
+    expected = sigma * float(norm.ppf(0.2140))
+    det = aruco.MarkerDetector("DICT_4X4_50", correct_dilation=True, inner_edge=method)
+    found = []
+    for tag_id, angle in [(3, 7.0), (11, 21.0), (23, -13.0)]:
+        img, outer = _blurred_marker(tag_id, 9.0, sigma, angle)
+        raw = aruco.MarkerDetector("DICT_4X4_50").detect(img).tags[tag_id]
+        refined = aruco.refine_corners(img, raw, 6, black=det._cells(tag_id), inner_edge=method)
+        assert refined is not None and refined[2] is not None
+        delta = refined[2]
+        corrected = aruco.remove_dilation({tag_id: refined[0]}, delta)[tag_id]
+        # the uncorrected corners: the black square looks smaller by about 0.79 sigma a side
+        shrink = float(np.mean(np.sum((raw - outer) * aruco._edge_offsets(outer[None])[0], axis=1)) / 2)
+        # (the pixel's own area adds to the blur)
+        assert shrink == pytest.approx(expected, abs=0.1)
+        found.append((delta, shrink, float(np.max(np.linalg.norm(corrected - outer, axis=1)))))
+    dilation, shrink = np.median([f[0] for f in found]), np.median([f[1] for f in found])
+    worst = max(f[2] for f in found)
+    print(f"{method}: dilation {dilation:+.3f} px, true {shrink:+.3f} px, corners within {worst:.3f} px")
+    assert dilation == pytest.approx(shrink, abs=0.1)
+    if method == "level":  # both polarities located alike: the shift is measured, not guessed
+        assert dilation == pytest.approx(shrink, abs=0.02)
+        assert worst < 0.05

@@ -17,7 +17,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from limbscan.config import MarkersConfig, PipelineConfig
+from limbscan.config import MarkersConfig, PipelineConfig, load_preset
 from limbscan.fileio import read_json, write_json
 from limbscan.inputs import ScanInput, inspect_folder
 from limbscan.runner import Stage, run_pipeline
@@ -45,7 +45,8 @@ def test_markers_on_synth_scan(synth_scan: Callable[..., Path], tmp_path: Path) 
         return {}
 
     scan = ScanFolder(folder, tmp_path / "work")
-    run_pipeline(scan, PipelineConfig(), scan_input,
+    # the scan's preset (scan.yaml: ci), as `limbscan run` would use
+    run_pipeline(scan, load_preset("ci"), scan_input,
                  stages=(Stage("frames", frames, ("frames",)),
                          Stage("markers", "limbscan.stages.markers:map_markers", ("markers",))))
     mp = read_json(scan.marker_map)

@@ -89,7 +89,8 @@ class MarkerDetector:
 
     def __init__(self, dictionary: str, expected_ids: Iterable[int] | None = None,
                  min_side_px: float = 8.0, min_side_ratio: float = 0.2, min_cell_px: float = 2.0,
-                 correct_dilation: bool = False, tone: str = "linear") -> None:
+                 correct_dilation: bool = False, tone: str = "linear",
+                 inner_edge: str = "level") -> None:
         self.dictionary_name = dictionary
         self.dictionary = get_dictionary(dictionary)
         n = dictionary_size(self.dictionary)
@@ -103,6 +104,9 @@ class MarkerDetector:
         self.min_side_ratio = min_side_ratio
         self.min_cell_px = min_cell_px
         self.correct_dilation = correct_dilation
+        if inner_edge not in ("level", "centroid"):
+            raise ConfigError(f"unknown inner-edge method {inner_edge!r}", "use 'level' or 'centroid'")
+        self.inner_edge = inner_edge
         if tone not in ("linear", "srgb"):
             raise ConfigError(f"unknown image tone {tone!r}", "use 'linear' or 'srgb'")
         self.tone = tone
@@ -147,7 +151,8 @@ class MarkerDetector:
                 continue
             undistort = (K, dist) if K is not None and dist is not None and np.any(dist != 0) else None
             refined = refine_corners(edges, quads[0], self.dictionary.markerSize + 2, undistort=undistort,
-                                     black=self._cells(tag_id) if self.correct_dilation else None)
+                                     black=self._cells(tag_id) if self.correct_dilation else None,
+                                     inner_edge=self.inner_edge)
             if refined is None:
                 out.rejected.append({"id": tag_id, "reason": "edges not straight (occluded or damaged)"})
                 continue
@@ -185,7 +190,8 @@ def refine_corners(gray: np.ndarray, quad: np.ndarray, cells: int, iterations: i
                    max_line_rms_px: float = 0.35,
                    undistort: tuple[np.ndarray, np.ndarray] | None = None,
                    black: np.ndarray | None = None, min_window_px: float = 1.25,
-                   min_contrast: float = 5.0) -> tuple[np.ndarray, float, float | None] | None:
+                   min_contrast: float = 5.0, inner_edge: str = "level",
+                   ) -> tuple[np.ndarray, float, float | None] | None:
     """Corners as intersections of straight lines fitted to the four outer edges.
 
     OpenCV's corner refinements pull the corners of a blurred black square inward by
@@ -284,7 +290,7 @@ def refine_corners(gray: np.ndarray, quad: np.ndarray, cells: int, iterations: i
     delta = None
     if black is not None:
         out_d = np.array([_intersect(distorted_lines[k - 1], distorted_lines[k]) for k in range(4)])
-        delta = border_dilation(img, out_d, black, iterations)
+        delta = border_dilation(img, out_d, black, iterations, method=inner_edge)
     return out, float(np.sqrt(var.mean())), delta
 
 
@@ -314,7 +320,8 @@ def _edge_offsets(uv: np.ndarray) -> np.ndarray:
 
 
 def border_dilation(img: np.ndarray, quad: np.ndarray, black: np.ndarray, iterations: int = 3,
-                    min_samples: int = 6, min_cell_px: float = 4.0) -> float | None:
+                    min_samples: int = 6, min_cell_px: float = 4.0,
+                    min_contrast: float = 5.0, method: str = "level") -> float | None:
     """How far (px) the black of a marker reaches beyond its true outline.
 
     Blur followed by a non-linear tone curve (every camera), or toner spread on the
@@ -322,10 +329,16 @@ def border_dilation(img: np.ndarray, quad: np.ndarray, black: np.ndarray, iterat
     and the scale follows. The black border's inner edge, where a white bit touches
     it, has the opposite polarity and moves the other way; comparing the measured
     border width with the width the outline predicts (through the homography of the
-    outer corners ``quad``) gives the shift. ``black`` is the marker's cell grid,
-    border included. Sides whose border is under ``min_cell_px`` wide are skipped (a
-    thin white bit is blurred by its neighbours). None when fewer than ``min_samples``
-    inner edge points exist.
+    outer corners ``quad``) gives the shift. ``method`` 'level' locates the inner edge as
+    :func:`refine_corners` locates the outer ones (where the profile crosses the mean of
+    its two ends), so both polarities are measured alike; 'centroid' takes the centroid
+    of the profile's gradient (on 1080p `limbscan synth` frames, 45-60 px markers, it
+    reads the dilation 0.013 px too small and the map comes out 0.09 % too large; on the
+    `ci` renders' 20-28 px markers it happens to cancel the GPU's mipmap blur better
+    than 'level', see the README). ``black`` is the marker's cell grid, border included. Sides whose border
+    is under ``min_cell_px`` wide are skipped (a thin white bit is blurred by its
+    neighbours); so are profiles with less than ``min_contrast`` grey levels between
+    their ends. None when fewer than ``min_samples`` inner edge points exist.
     """
     c = black.shape[0]
     H = cv2.getPerspectiveTransform(np.array([[0, 0], [c, 0], [c, c], [0, c]], np.float32),
@@ -356,17 +369,32 @@ def border_dilation(img: np.ndarray, quad: np.ndarray, black: np.ndarray, iterat
             continue  # a white bit this thin is blurred by its neighbours: no reliable edge
         half = float(np.clip(0.45 * np.median(width), 0.5, 4.0))
         offs = np.arange(-half, half + 1e-9, 0.125 if half < 1.0 else 0.25)
+        rows = np.arange(len(pred))
         mid = 0.5 * (offs[1:] + offs[:-1])
+        valid = np.ones(len(pred), bool)
         shift = np.zeros(len(pred))
         for _ in range(iterations):
             samples = (pred + shift[:, None] * n)[:, None, :] + offs[None, :, None] * n
             prof = cv2.remap(img, samples[..., 0].astype(np.float32), samples[..., 1].astype(np.float32),
                              cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
-            grad = np.clip(-np.diff(prof, axis=1), 0.0, None)  # light bit -> dark border outward
-            weight = grad.sum(axis=1)
-            step = np.where(weight > 1e-3, (grad * mid).sum(axis=1) / np.maximum(weight, 1e-9), 0.0)
+            if method == "level":
+                # light bit (inside) -> dark border (outward): the edge is where the
+                # profile crosses the mean of its two ends, as the outer edges are located
+                light, dark = prof[:, :2].mean(axis=1), prof[:, -2:].mean(axis=1)
+                level = 0.5 * (dark + light)
+                j = np.clip(np.argmax(prof <= level[:, None], axis=1), 1, len(offs) - 1)
+                p0, p1 = prof[rows, j - 1], prof[rows, j]
+                fall = p0 - p1
+                frac = np.clip((p0 - level) / np.where(np.abs(fall) > 1e-6, fall, 1e-6), 0.0, 1.0)
+                valid = light - dark > min_contrast
+                step = np.where(valid, offs[j - 1] + frac * (offs[j] - offs[j - 1]), 0.0)
+            else:  # centroid of the light-to-dark gradient
+                grad = np.clip(-np.diff(prof, axis=1), 0.0, None)
+                weight = grad.sum(axis=1)
+                valid = weight > 1e-3
+                step = np.where(valid, (grad * mid).sum(axis=1) / np.maximum(weight, 1e-9), 0.0)
             shift += np.clip(step, -1.0, 1.0)
-        ok = np.abs(shift) < 0.5 * np.median(width)
+        ok = valid & (np.abs(shift) < 0.5 * np.median(width))
         # measured width = predicted - shift (shift > 0 moves the inner edge outward)
         deltas.append((-shift[ok]) / (2.0 * (1.0 - 1.0 / c)))
     if not deltas:

@@ -140,6 +140,11 @@ class MarkersConfig:
     moves the 50 % level of every edge into the black: uncorrected, the markers look
     about 0.3 px smaller and the whole map comes out about 2 % too large (`limbscan
     synth` renders this way); toner spread on the print does the opposite."""
+    dilation_edge: Literal["level", "centroid"] = "level"
+    """How the border's inner edges are located for ``correct_dilation``: 'level' as the
+    outer edges are (where the profile crosses the mean of its ends; both polarities
+    measured alike); 'centroid' by the centroid of the gradient (the ``ci`` preset: on
+    its 20-28 px synthetic markers it cancels the renderer's mipmap blur better)."""
     unmeasured_dilation_sigma_factor: float = 10.0
     """With ``correct_dilation``, frames whose own dilation cannot be measured (markers
     too small for the inner border edges) get the scan's median and their corner

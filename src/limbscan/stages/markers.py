@@ -93,7 +93,8 @@ def map_markers(scan: ScanFolder, config: PipelineConfig, scan_input: ScanInput)
     camera, camera_path = load_frames_camera(scan, scan_input)
     K, dist = camera.K, camera.dist
     detector = aruco.MarkerDetector(spec.dictionary, cfg.marker_ids or None, cfg.min_marker_px,
-                                    correct_dilation=cfg.correct_dilation, tone=cfg.image_tone)
+                                    correct_dilation=cfg.correct_dilation, tone=cfg.image_tone,
+                                    inner_edge=cfg.dilation_edge)
 
     observations: dict[str, aruco.FrameObservations] = {}
     sigmas: dict[str, dict[int, float]] = {}
