@@ -24,6 +24,7 @@ import logging
 import sys
 import time
 from pathlib import Path
+from typing import Any
 
 import av
 import cv2
@@ -94,6 +95,19 @@ def accuracy(mesh: trimesh.Trimesh, gt: trimesh.Trimesh, cut: float, n: int = 30
             "gt_coverage_1mm": float((d_ba < 1.0).mean())}
 
 
+def accuracy_by_cut(mesh: trimesh.Trimesh, gt: trimesh.Trimesh, cuts: list[float]
+                    ) -> dict[str, dict[str, float]]:
+    """:func:`accuracy` above each cut height, keyed ``z>CUT``."""
+    return {f"z>{c:g}": {k: round(v, 4) for k, v in accuracy(mesh, gt, c).items()} for c in cuts}
+
+
+def _emit(result: dict[str, Any], out: Path | None) -> None:
+    text = json.dumps(result, indent=2)
+    print(text)
+    if out:
+        out.write_text(text)
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("scan", type=Path, help="synthetic scan folder (limbscan synth output)")
@@ -104,7 +118,8 @@ def main() -> int:
     ap.add_argument("--max-image-size", type=int, default=None, help="override dense.max_image_size")
     ap.add_argument("--carve-views", type=int, default=None, help="override dense.carve_views")
     ap.add_argument("--cut", type=float, nargs="+", default=[2.0],
-                    help="compare above this height (mm); several give one result each")
+                    help="compare above this height (mm); several give one result each "
+                         "(accuracy_by_cut; accuracy is the first)")
     ap.add_argument("--mesh", type=Path, default=None,
                     help="measure this mesh against the ground truth instead of reconstructing")
     ap.add_argument("--masks", default="object", choices=("object", "limb"),
@@ -113,16 +128,11 @@ def main() -> int:
     ap.add_argument("--save", type=Path, default=None, help="folder for mesh.ply / points.ply")
     args = ap.parse_args()
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(message)s")
+    gt = trimesh.load(str(args.scan / "ground_truth" / "limb.ply"), force="mesh")
     if args.mesh is not None:
         mesh = trimesh.load(str(args.mesh), force="mesh")
-        gt = trimesh.load(str(args.scan / "ground_truth" / "limb.ply"), force="mesh")
-        res = {"scan": str(args.scan), "mesh": str(args.mesh), "watertight": bool(mesh.is_watertight),
-               "accuracy": {f"z>{c:g}": {k: round(v, 4) for k, v in accuracy(mesh, gt, c).items()}
-                            for c in args.cut}}
-        text = json.dumps(res, indent=2)
-        print(text)
-        if args.out:
-            args.out.write_text(text)
+        _emit({"scan": str(args.scan), "mesh": str(args.mesh), "watertight": bool(mesh.is_watertight),
+               "accuracy_by_cut": accuracy_by_cut(mesh, gt, args.cut)}, args.out)
         return 0
     cfg = load_preset(args.preset).dense
     params = builtin_params(cfg)
@@ -140,22 +150,18 @@ def main() -> int:
         t1 = time.perf_counter()
         result = reconstruct(views, params)
         wall = time.perf_counter() - t1
-    gt = trimesh.load(str(args.scan / "ground_truth" / "limb.ply"), force="mesh")
-    acc = accuracy(result.mesh, gt, args.cut[0])
+    by_cut = accuracy_by_cut(result.mesh, gt, args.cut)
     out = {"scan": str(args.scan), "preset": args.preset, "views": len(views),
            "image_size": list(views[0].size), "params": {k: getattr(params, k) for k in
                                                         ("max_image_size", "num_views", "voxel_mm",
                                                          "pairs_per_view", "carve_views")},
            "stage_wall_s": round(wall, 1), "decode_s": round(load_s, 1),
            "peak_memory_mb": round(mem.peak_mb, 1), "cut_z_mm": args.cut[0],
-           "accuracy": {k: round(v, 4) for k, v in acc.items()},
+           "accuracy": next(iter(by_cut.values())), "accuracy_by_cut": by_cut,
            "watertight": bool(result.mesh.is_watertight), "report": result.report}
     out["report"].pop("pairs", None)
     out["report"].pop("reference_views", None)
-    text = json.dumps(out, indent=2)
-    print(text)
-    if args.out:
-        args.out.write_text(text)
+    _emit(out, args.out)
     if args.save:
         from limbscan.scanfolder import ScanFolder
 

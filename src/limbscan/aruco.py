@@ -290,7 +290,7 @@ def refine_corners(gray: np.ndarray, quad: np.ndarray, cells: int, iterations: i
     delta = None
     if black is not None:
         out_d = np.array([_intersect(distorted_lines[k - 1], distorted_lines[k]) for k in range(4)])
-        delta = border_dilation(img, out_d, black, iterations, method=inner_edge)
+        delta = border_dilation(img, out_d, black, iterations, inner_edge=inner_edge)
     return out, float(np.sqrt(var.mean())), delta
 
 
@@ -321,7 +321,7 @@ def _edge_offsets(uv: np.ndarray) -> np.ndarray:
 
 def border_dilation(img: np.ndarray, quad: np.ndarray, black: np.ndarray, iterations: int = 3,
                     min_samples: int = 6, min_cell_px: float = 4.0,
-                    min_contrast: float = 5.0, method: str = "level") -> float | None:
+                    min_contrast: float = 5.0, inner_edge: str = "level") -> float | None:
     """How far (px) the black of a marker reaches beyond its true outline.
 
     Blur followed by a non-linear tone curve (every camera), or toner spread on the
@@ -329,16 +329,17 @@ def border_dilation(img: np.ndarray, quad: np.ndarray, black: np.ndarray, iterat
     and the scale follows. The black border's inner edge, where a white bit touches
     it, has the opposite polarity and moves the other way; comparing the measured
     border width with the width the outline predicts (through the homography of the
-    outer corners ``quad``) gives the shift. ``method`` 'level' locates the inner edge as
-    :func:`refine_corners` locates the outer ones (where the profile crosses the mean of
-    its two ends), so both polarities are measured alike; 'centroid' takes the centroid
-    of the profile's gradient (on 1080p `limbscan synth` frames, 45-60 px markers, it
-    reads the dilation 0.013 px too small and the map comes out 0.09 % too large; on the
-    `ci` renders' 20-28 px markers it happens to cancel the GPU's mipmap blur better
-    than 'level', see the README). ``black`` is the marker's cell grid, border included. Sides whose border
-    is under ``min_cell_px`` wide are skipped (a thin white bit is blurred by its
-    neighbours); so are profiles with less than ``min_contrast`` grey levels between
-    their ends. None when fewer than ``min_samples`` inner edge points exist.
+    outer corners ``quad``) gives the shift. ``inner_edge`` 'level' locates the inner
+    edge as :func:`refine_corners` locates the outer ones (where the profile crosses the
+    mean of its two ends), so both polarities are measured alike; 'centroid' takes the
+    centroid of the profile's gradient (on 1080p `limbscan synth` frames, 45-60 px
+    markers, it reads the dilation 0.013 px too small and the map comes out 0.09 % too
+    large; on the `ci` renders' 20-28 px markers it happens to cancel the GPU's mipmap
+    blur better than 'level', see the README). ``black`` is the marker's cell grid,
+    border included. Sides whose border is under ``min_cell_px`` wide are skipped (a thin
+    white bit is blurred by its neighbours); so are profiles with less than
+    ``min_contrast`` grey levels between their ends (level) or no gradient (centroid).
+    None when fewer than ``min_samples`` inner edge points exist.
     """
     c = black.shape[0]
     H = cv2.getPerspectiveTransform(np.array([[0, 0], [c, 0], [c, c], [0, c]], np.float32),
@@ -377,7 +378,7 @@ def border_dilation(img: np.ndarray, quad: np.ndarray, black: np.ndarray, iterat
             samples = (pred + shift[:, None] * n)[:, None, :] + offs[None, :, None] * n
             prof = cv2.remap(img, samples[..., 0].astype(np.float32), samples[..., 1].astype(np.float32),
                              cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
-            if method == "level":
+            if inner_edge == "level":
                 # light bit (inside) -> dark border (outward): the edge is where the
                 # profile crosses the mean of its two ends, as the outer edges are located
                 light, dark = prof[:, :2].mean(axis=1), prof[:, -2:].mean(axis=1)

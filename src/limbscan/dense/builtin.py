@@ -145,9 +145,7 @@ def consistency_neighbours(depths: list[DepthMap], target: FloatArray, k: int) -
     pairs = [frozenset((d.name, d.source)) for d in depths]
     neigh = []
     for i in range(len(depths)):
-        cos = dirs @ dirs[i]
-        cos[i] = -2.0
-        order = [int(j) for j in np.argsort(-cos) if j != i and pairs[j] != pairs[i]]
+        order = [int(j) for j in np.argsort(-(dirs @ dirs[i])) if j != i and pairs[j] != pairs[i]]
         neigh.append(order[:k])
     return neigh
 
