@@ -2,7 +2,9 @@
 
 Views are built from the ground truth (``ground_truth/cameras.json`` poses, frames
 decoded from ``video.mp4`` at those indices, ``ground_truth/masks/object`` masks),
-so the figure measures the dense stage alone, independent of SfM. Accuracy: the raw
+so the figure measures the dense stage alone, independent of SfM. The stage bounds its
+depth search by the SfM points on the limb; here ``--sparse gt`` (the default) stands in
+for them with ground-truth surface vertices (``none``: an unbounded search). Accuracy: the raw
 mesh against ``ground_truth/limb.ply``, both cut at z > ``--cut`` mm (above the base);
 mesh→GT distances of area-uniform surface samples give RMSE / P95 / max, and the
 symmetric Hausdorff distance is the larger of the two one-sided maxima.
@@ -124,6 +126,9 @@ def main() -> int:
                     help="measure this mesh against the ground truth instead of reconstructing")
     ap.add_argument("--masks", default="object", choices=("object", "limb"),
                     help="ground-truth masks to use (the pipeline's masks cover limb + base)")
+    ap.add_argument("--sparse", default="gt", choices=("gt", "none"),
+                    help="points that bound the depth search (the stage uses the SfM points; "
+                         "gt: 5000 ground-truth surface vertices stand in for them)")
     ap.add_argument("--out", type=Path, default=None, help="JSON results file")
     ap.add_argument("--save", type=Path, default=None, help="folder for mesh.ply / points.ply")
     args = ap.parse_args()
@@ -146,12 +151,17 @@ def main() -> int:
     t0 = time.perf_counter()
     views = load_gt_views(args.scan, args.views, args.masks)
     load_s = time.perf_counter() - t0
+    sparse = None
+    if args.sparse == "gt":
+        rng = np.random.default_rng(0)
+        idx = rng.choice(len(gt.vertices), min(5000, len(gt.vertices)), replace=False)
+        sparse = np.asarray(gt.vertices[idx], np.float64).T
     with PeakMemory() as mem:
         t1 = time.perf_counter()
-        result = reconstruct(views, params)
+        result = reconstruct(views, params, sparse)
         wall = time.perf_counter() - t1
     by_cut = accuracy_by_cut(result.mesh, gt, args.cut)
-    out = {"scan": str(args.scan), "preset": args.preset, "views": len(views),
+    out = {"scan": str(args.scan), "preset": args.preset, "views": len(views), "sparse": args.sparse,
            "image_size": list(views[0].size), "params": {k: getattr(params, k) for k in
                                                         ("max_image_size", "num_views", "voxel_mm",
                                                          "pairs_per_view", "carve_views")},

@@ -151,6 +151,56 @@ def test_builtin_reconstructs_scene_accurately(views: list[View]) -> None:
     assert set(rep["times_s"]) >= {"hull_s", "depth_s", "filter_s", "fusion_s", "mesh_s", "total_s"}
 
 
+@pytest.mark.parametrize("swap", [False, True])
+def test_wide_pair_keeps_an_off_centre_object_in_frame(swap: bool) -> None:
+    """A pair 40 degrees apart with the dome near the image's side: the rectifying rotation
+    (about 20 degrees each) moves it by ~120 px, out of a rectified image of the original
+    size and principal point (0 % covered; 5-19 % with the dome centred). The rectified
+    frame follows the mask: most of the dome gets depths, and right ones."""
+    from dense_scene import AXES, CENTER, TARGET, look_at, render
+    from limbscan.dense.stereo import compute_depth
+
+    w, h, f, dist = 320, 240, 330.0, 430.0
+    K = np.array([[f, 0, (w - 1) / 2], [0, f, (h - 1) / 2], [0, 0, 1.0]])
+    views = []
+    for az in (np.radians(-20.0), np.radians(20.0)):
+        e = np.radians(20.0)
+        c = TARGET + dist * np.array([np.cos(e) * np.cos(az), np.cos(e) * np.sin(az), np.sin(e)])
+        side = np.array([-np.sin(az), np.cos(az), 0.0])  # the dome lands near the image's side
+        R, t = look_at(c, TARGET + 95.0 * side)
+        img, mask = render(K, R, t, w, h)
+        views.append(View(f"az{np.degrees(az):+.0f}", img, mask, K.copy(), R, t))
+    ref, src = views[::-1] if swap else views
+    zc = float((ref.R @ TARGET + ref.t)[2])
+    dm = compute_depth(ref, src, (zc - 80.0, zc + 80.0))
+    assert dm is not None
+    pts, _ = dm.points()
+    u, v, _z = ref.project(pts)
+    covered = np.zeros(ref.mask.shape, bool)
+    inside = (u >= 0) & (v >= 0) & (u <= w - 1) & (v <= h - 1)
+    covered[np.rint(v[inside]).astype(int), np.rint(u[inside]).astype(int)] = True
+    core = cv2.erode(ref.mask.astype(np.uint8), np.ones((9, 9), np.uint8)) > 0
+    assert covered[core].mean() > 0.5, covered[core].mean()  # was 0 (0.05-0.19 centred)
+    # the depths lie on the ellipsoid: |(p - c) / axes| = 1
+    r = np.linalg.norm((pts.T - CENTER) / AXES, axis=1)
+    assert np.median(np.abs(r - 1.0)) * AXES.min() < 0.3
+
+
+def test_limb_roi_from_sparse_points() -> None:
+    from limbscan.dense.builtin import limb_roi
+
+    rng = np.random.default_rng(3)
+    limb = rng.uniform([-40, -30, 10], [40, 30, 150], size=(400, 3))
+    base = rng.uniform([-150, -150, -0.5], [150, 150, 0.5], size=(2000, 3))  # marker points
+    stray = np.array([[900.0, 0.0, 50.0]])  # one mismatched point far away
+    p = BuiltinParams(roi_margin_mm=25.0, limb_above_mm=8.0, z_min_mm=-2.0)
+    box = limb_roi(np.vstack([limb, base, stray]).T, p)
+    assert box is not None
+    assert np.allclose(box.lo, [-65, -55, -2], atol=2) and np.allclose(box.hi, [65, 55, 175], atol=2)
+    assert limb_roi(limb[:20].T, p) is None  # too few points: the search is not bounded
+    assert limb_roi(None, p) is None
+
+
 def test_ray_normal_cos_of_planes() -> None:
     from limbscan.dense.stereo import ray_normal_cos
 

@@ -166,6 +166,28 @@ def test_sfm_end_to_end_metric_accuracy(rendered: Path, tmp_path: Path) -> None:
     assert errors["limb_point_distance_median_mm"] <= 0.2
 
 
+@pytest.mark.slow
+def test_marker_pose_mapper_triangulates_from_the_marker_map(rendered: Path, tmp_path: Path
+                                                            ) -> None:
+    """sfm.mapper: marker-poses: no incremental mapping; the matches are triangulated from
+    the marker-map poses (0.3 mm of made-up noise here) and the joint adjustment with the
+    marker corners refines them to the accuracy of the incremental path."""
+    scan = copy_scan(rendered, tmp_path)
+    run_sfm(scan, config(mapper="marker-poses"))
+    rep = report(scan)
+    assert [a["strategy"] for a in rep["attempts"]] == ["marker-poses"]
+    assert rep["strategy"] == "marker-poses" and rep["registered_fraction"] >= 0.95
+    assert "map_incremental_s" not in rep["timings_s"]
+    assert rep["marker_adjustment"]["corner_points"] >= 40
+    rec = pycolmap.Reconstruction(scan.sfm_model_dir)
+    errors = cs.ground_truth_errors(rec, cs.load_truth_centres(rendered / "truth.json"),
+                                    rendered / "limb.ply")
+    assert errors["centre_error_median_mm"] <= 0.3
+    assert errors["centre_error_max_mm"] <= 1.5
+    assert errors["scale_error_pct"] <= 0.05
+    assert errors["limb_point_distance_median_mm"] <= 0.2
+
+
 # --------------------------------------------------------------------------- retry and errors
 
 

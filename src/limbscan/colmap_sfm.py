@@ -417,9 +417,10 @@ def map_from_poses(
     poses: dict[str, MarkerPose],
     threads: int,
     seed: int,
+    refine: bool = True,
 ) -> pycolmap.Reconstruction | None:
-    """Triangulate with the marker-map poses, then bundle-adjust poses and points
-    (intrinsics fixed); images with too few points are deregistered."""
+    """Triangulate with the marker-map poses, then (``refine``) bundle-adjust poses and
+    points (intrinsics fixed); images with too few points are deregistered."""
     with contextlib.closing(pycolmap.Database.open(database)) as db:
         cameras = db.read_all_cameras()
         images = db.read_all_images()
@@ -443,7 +444,8 @@ def map_from_poses(
     out_dir.mkdir(parents=True, exist_ok=True)
     rec = pycolmap.triangulate_points(rec, database, images_dir, out_dir, clear_points=True,
                                       options=opts, refine_intrinsics=False)
-    refine_model(rec, threads)
+    if refine:
+        refine_model(rec, threads)
     drop_weak_images(rec)
     return rec if rec.num_reg_images() >= 2 else None
 

@@ -176,6 +176,14 @@ class SfmConfig:
     """exhaustive (all pairs), poses (pairs from marker-map view overlap) or sequential."""
     pose_neighbours: int = 20
     """Neighbours per image for the poses/sequential matchers."""
+    mapper: Literal["incremental", "marker-poses"] = "incremental"
+    """First mapping strategy: COLMAP's incremental mapper, or triangulation of the matches
+    from the marker-map poses (with ``refine: markers`` the joint bundle adjustment with the
+    marker corners then refines poses and points; no incremental registration). The other
+    strategies stay as fallbacks."""
+    corner_rounds: int = 3
+    """refine: markers: bundle adjustments, each weighting the corners by the previous
+    one's residuals (the first weighs corners and features alike)."""
     min_registered_fraction: float = 0.8
     """A model registering fewer frames than this fraction is a failure."""
     max_alignment_residual_mm: float = 3.0

@@ -75,6 +75,10 @@ class BuiltinParams:
     silhouette_margin_px: float = 1.0
     z_min_mm: float = -2.0
     limb_above_mm: float = 8.0
+    roi_margin_mm: float = 25.0
+    """With sparse points, depths are searched in the box of those above ``limb_above_mm``
+    grown by this margin (the base is cut at ``z_min_mm``)."""
+    roi_min_points: int = 50
     search_radius_mm: float = 300.0
     object_radius_mm: float = 200.0
     search_height_mm: float = 600.0
@@ -133,6 +137,8 @@ class DepthStage:
     depths: list[DepthMap]
     times: dict[str, float]
     t0: float
+    roi: Box | None = None
+    """The limb's box from the sparse points that bounded the depth search (None: unbounded)."""
 
 
 def consistency_neighbours(depths: list[DepthMap], target: FloatArray, k: int) -> list[list[int]]:
@@ -150,13 +156,38 @@ def consistency_neighbours(depths: list[DepthMap], target: FloatArray, k: int) -
     return neigh
 
 
-def reconstruct(views: list[View], params: BuiltinParams | None = None) -> DenseResult:
-    """Dense surface of the masked object seen by ``views`` (mm, the views' world frame)."""
+def reconstruct(views: list[View], params: BuiltinParams | None = None,
+                sparse: FloatArray | None = None) -> DenseResult:
+    """Dense surface of the masked object seen by ``views`` (mm, the views' world frame).
+    ``sparse`` (3 x N, e.g. the SfM points) bounds the depth search to the limb's box."""
     p = params or BuiltinParams()
-    return fuse_depths(compute_depths(views, p), p)
+    return fuse_depths(compute_depths(views, p, sparse), p)
 
 
-def compute_depths(views: list[View], p: BuiltinParams) -> DepthStage:
+def limb_roi(sparse: FloatArray | None, p: BuiltinParams) -> Box | None:
+    """The box that bounds the depth search: the sparse points above ``limb_above_mm``
+    (0.5-99.5 percentiles) grown by ``roi_margin_mm``, down to ``z_min_mm``; None with
+    fewer than ``roi_min_points`` such points."""
+    if sparse is None:
+        return None
+    pts = np.asarray(sparse, np.float64)
+    pts = pts[:, np.isfinite(pts).all(axis=0) & (pts[2] > p.limb_above_mm)]
+    if pts.shape[1] < p.roi_min_points:
+        return None
+    lo, hi = np.percentile(pts, [0.5, 99.5], axis=1)
+    m = p.roi_margin_mm
+    return Box(np.array([lo[0] - m, lo[1] - m, p.z_min_mm]), hi + m)
+
+
+def _corners(box: Box) -> FloatArray:
+    """The eight corners (3 x 8) of a box."""
+    lo, hi = box.lo, box.hi
+    return np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1])
+                     for z in (lo[2], hi[2])], dtype=np.float64).T
+
+
+def compute_depths(views: list[View], p: BuiltinParams, sparse: FloatArray | None = None
+                   ) -> DepthStage:
     """Silhouette hull, reference views, stereo partners and their raw depth maps."""
     _check_views(views)
     times: dict[str, float] = {}
@@ -179,6 +210,8 @@ def compute_depths(views: list[View], p: BuiltinParams) -> DepthStage:
     box0 = bounding_box(pts0, coarse, p.z_min_mm)
     pts1 = hull_points(sil_obj, box0, coarse / 2)
     hull_sample = pts1 if pts1.shape[1] else pts0
+    roi = limb_roi(sparse, p)
+    roi_pts = _corners(roi) if roi is not None else None
     times["hull_s"] = time.perf_counter() - t0
 
     # ---- depth maps
@@ -203,13 +236,17 @@ def compute_depths(views: list[View], p: BuiltinParams) -> DepthStage:
         zt = float(ref.project(target0.astype(np.float32).reshape(3, 1))[2][0])
         z_lo = max(float(z[seen].min()), zt - p.object_radius_mm, 0.2 * zt)
         z_hi = min(float(z[seen].max()), zt + p.object_radius_mm)
+        if roi_pts is not None:
+            zr = ref.project(roi_pts.astype(np.float32))[2]
+            z_lo, z_hi = max(z_lo, float(zr.min())), min(z_hi, float(zr.max()))
         if z_hi <= z_lo:
             continue
-        dm = compute_depth(ref, usable[pair.src], (z_lo, z_hi), p.stereo)
+        dm = compute_depth(ref, usable[pair.src], (z_lo, z_hi), p.stereo, roi_pts)
         if dm is not None:
             depths.append(dm)
     times["depth_s"] = time.perf_counter() - t1
-    return DepthStage(views, usable, carve, sil_obj, box0, target0, target, refs, pairs, depths, times, t0)
+    return DepthStage(views, usable, carve, sil_obj, box0, target0, target, refs, pairs, depths, times, t0,
+                      roi)
 
 
 def fuse_depths(st: DepthStage, p: BuiltinParams) -> DenseResult:
@@ -310,6 +347,7 @@ def fuse_depths(st: DepthStage, p: BuiltinParams) -> DenseResult:
         "depth_pixels_consistent": int(sum(kept)),
         "points": len(points),
         "box_mm": [box.lo.tolist(), box.hi.tolist()],
+        "search_box_mm": [st.roi.lo.tolist(), st.roi.hi.tolist()] if st.roi is not None else None,
         "voxel_mm": p.voxel_mm,
         "band_voxels": int(band.points.shape[1]),
         "band_voxels_active": int(band.active.sum()),

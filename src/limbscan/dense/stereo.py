@@ -96,6 +96,10 @@ class StereoParams:
     and would read free space through the limb."""
     normal_px: int = 2
     """Half-width (px) of the central differences that estimate the depth map's normals."""
+    frame_margin_px: int = 16
+    """The rectified images frame the reference mask's bounding box with this margin."""
+    max_frame_scale: float = 1.5
+    """...and are at most this many times the original width and height."""
 
 
 def _sgbm(params: StereoParams, min_disp: int, num_disp: int) -> cv2.StereoSGBM:
@@ -201,33 +205,111 @@ def ray_normal_cos(depth: NDArray[np.float32], K: FloatArray, half: int) -> NDAr
     return cos
 
 
+def _mask_corners(mask: NDArray[np.bool_]) -> NDArray[np.float64] | None:
+    """The four corners (2 x 4, px) of the mask's bounding box; None for an empty mask."""
+    ys, xs = np.nonzero(mask.any(axis=1))[0], np.nonzero(mask.any(axis=0))[0]
+    if not len(ys):
+        return None
+    x0, x1, y0, y1 = float(xs[0]) - 0.5, float(xs[-1]) + 0.5, float(ys[0]) - 0.5, float(ys[-1]) + 0.5
+    return np.array([[x0, x1, x1, x0], [y0, y0, y1, y1]])
+
+
+def _rectified_box(view: View, R_rect: FloatArray, P: FloatArray, roi: FloatArray | None
+                   ) -> NDArray[np.float64] | None:
+    """Bounding box (x0, y0, x1, y1) of ``view``'s mask in its rectified image (P's pixels),
+    cut to the projection of the ``roi`` points (3 x N world) when given; None for an
+    empty mask or one that reaches behind the rectified camera."""
+    corners = _mask_corners(view.mask)
+    if corners is None:
+        return None
+    H = P[:3, :3] @ R_rect @ np.linalg.inv(view.K)
+    q = H @ np.vstack([corners, np.ones(4)])
+    if (q[2] <= 1e-9).any():
+        return None
+    x, y = q[0] / q[2], q[1] / q[2]
+    box = np.array([x.min(), y.min(), x.max(), y.max()])
+    if roi is not None:
+        c = P[:3, :3] @ R_rect @ (view.R @ roi + view.t.reshape(3, 1))
+        if (c[2] > 1e-9).all():
+            u, v = c[0] / c[2], c[1] / c[2]
+            cut = np.array([max(box[0], u.min()), max(box[1], v.min()),
+                            min(box[2], u.max()), min(box[3], v.max())])
+            if cut[2] > cut[0] and cut[3] > cut[1]:
+                box = cut
+    return box
+
+
+def rectified_frame(ref: View, src: View, R1: FloatArray, R2: FloatArray, P1: FloatArray,
+                    P2: FloatArray, pad_px: tuple[int, int, int], max_scale: float,
+                    roi: FloatArray | None = None) -> tuple[FloatArray, tuple[int, int]] | None:
+    """Rectified intrinsics of the reference view and the image size that frame its
+    object mask (``cv2.stereoRectify`` keeps the original size and principal point: at
+    wide angles its rotation pushed half the limb out of the image).
+
+    ``pad_px`` is the margin (left, right, top/bottom) around the mask's box (cut to the
+    ``roi`` points' projection when given); the rows also cover the source mask's. The
+    size is at most ``max_scale`` times the original. None when the masks do not map into
+    the rectified images."""
+    box1 = _rectified_box(ref, R1, P1, roi)
+    box2 = _rectified_box(src, R2, P2, roi)
+    if box1 is None or box2 is None:
+        return None
+    w0, h0 = ref.size
+    left, right, rows = pad_px
+    x0 = float(np.floor(box1[0] - left))
+    y0 = float(np.floor(min(box1[1], box2[1]) - rows))
+    width = min(int(np.ceil(box1[2] + right - x0)), int(max_scale * w0))
+    height = min(int(np.ceil(max(box1[3], box2[3]) + rows - y0)), int(max_scale * h0))
+    if width < 16 or height < 16:
+        return None
+    K1 = np.array(P1[:3, :3], dtype=np.float64)
+    K1[0, 2] -= x0
+    K1[1, 2] -= y0
+    return K1, (width, height)
+
+
 def compute_depth(ref: View, src: View, depth_range: tuple[float, float],
-                  params: StereoParams | None = None) -> DepthMap | None:
+                  params: StereoParams | None = None, roi: FloatArray | None = None
+                  ) -> DepthMap | None:
     """Depth map of ``ref`` from the pair (ref, src), in ref's rectified camera.
 
     ``depth_range`` is the object's (min, max) depth in the reference camera (mm),
-    which bounds the disparity search. Returns ``None`` when the pair does not
+    which bounds the disparity search. The rectified images frame the reference
+    view's mask (within the projection of the ``roi`` points, 3 x N world, when given;
+    e.g. the corners of the limb's box), and the source image is shifted so the search is centred on zero
+    disparity (a short search, no lost border). Returns ``None`` when the pair does not
     rectify horizontally.
     """
     params = params or StereoParams()
     size = ref.size
     R_rel = src.R @ ref.R.T
     t_rel = src.t - R_rel @ ref.t
-    R1, R2, P1, P2, _Q, _r1, _r2 = cv2.stereoRectify(
-        ref.K, np.zeros(5), src.K, np.zeros(5), size, R_rel, t_rel.reshape(3, 1),
-        flags=cv2.CALIB_ZERO_DISPARITY, alpha=-1)
+    rect = cv2.stereoRectify(ref.K, np.zeros(5), src.K, np.zeros(5), size, R_rel,
+                             t_rel.reshape(3, 1), flags=cv2.CALIB_ZERO_DISPARITY, alpha=-1)
+    R1, R2, P1, P2 = (np.asarray(m, dtype=np.float64) for m in rect[:4])
     if abs(P2[1, 3]) > abs(P2[0, 3]):
         log.debug("pair %s/%s rectifies vertically, skipped", ref.name, src.name)
         return None
-    fb = -float(P2[0, 3])  # disparity = fb / Z
+    fb = -float(P2[0, 3])  # disparity = fb / Z + (cx1 - cx2)
     zmin, zmax = depth_range
     # Depth in the rectified camera differs slightly from the original one; pad the range.
     d_a, d_b = fb / (zmax * 1.05), fb / (zmin * 0.95)
     lo, hi = min(d_a, d_b), max(d_a, d_b)
-    min_disp = int(np.floor(lo)) - params.disparity_margin
-    num_disp = int(np.ceil((hi - min_disp + params.disparity_margin) / 16.0)) * 16
-    m1x, m1y = cv2.initUndistortRectifyMap(ref.K, np.zeros(5), R1, P1, size, cv2.CV_32FC1)
-    m2x, m2y = cv2.initUndistortRectifyMap(src.K, np.zeros(5), R2, P2, size, cv2.CV_32FC1)
+    shift = float(np.round(0.5 * (lo + hi)))  # cx2 = cx1 + shift: disparities around 0
+    min_disp = int(np.floor(lo - shift)) - params.disparity_margin
+    num_disp = int(np.ceil((hi - shift - min_disp + params.disparity_margin) / 16.0)) * 16
+    # Semi-global matching leaves max_disp columns on the left and -min_disp on the right
+    # without a disparity: the frame's margins hold them.
+    m = params.frame_margin_px
+    pads = (m + max(min_disp + num_disp, 0), m + max(-min_disp, 0), m)
+    frame = rectified_frame(ref, src, R1, R2, P1, P2, pads, params.max_frame_scale, roi)
+    if frame is None:
+        return None
+    K1, rsize = frame
+    K2 = K1.copy()
+    K2[0, 2] += shift
+    m1x, m1y = cv2.initUndistortRectifyMap(ref.K, np.zeros(5), R1, K1, rsize, cv2.CV_32FC1)
+    m2x, m2y = cv2.initUndistortRectifyMap(src.K, np.zeros(5), R2, K2, rsize, cv2.CV_32FC1)
     left = np.asarray(cv2.remap(ref.grey(), m1x, m1y, cv2.INTER_LINEAR), dtype=np.uint8)
     right = np.asarray(cv2.remap(src.grey(), m2x, m2y, cv2.INTER_LINEAR), dtype=np.uint8)
     mask = cv2.remap(ref.mask.astype(np.uint8), m1x, m1y, cv2.INTER_NEAREST) > 0
@@ -244,7 +326,7 @@ def compute_depth(ref: View, src: View, depth_range: tuple[float, float],
     valid = valid & (disp != 0)
     depth = np.zeros(disp.shape, np.float32)
     with np.errstate(divide="ignore", invalid="ignore"):
-        depth[valid] = (fb / disp[valid]).astype(np.float32)
+        depth[valid] = (fb / (disp[valid] + np.float32(shift))).astype(np.float32)
     depth[(depth < zmin * 0.9) | (depth > zmax * 1.1)] = 0.0
     if params.edge_px > 0 or params.edge_far_px > 0:
         src_depth = depth.copy()
@@ -254,8 +336,7 @@ def compute_depth(ref: View, src: View, depth_range: tuple[float, float],
             far = src_depth.copy()
             drop_far_edges(far, params.edge_far_px, params.jump_mm)
             depth[far == 0] = 0.0
-    K_r = np.asarray(P1[:3, :3], dtype=np.float64)
-    R_r = np.asarray(R1, dtype=np.float64) @ ref.R
-    t_r = np.asarray(R1, dtype=np.float64) @ ref.t
-    cos = ray_normal_cos(depth, K_r, params.normal_px)
-    return DepthMap(ref.name, depth, K_r, R_r, t_r, left, cos=cos, source=src.name)
+    R_r = R1 @ ref.R
+    t_r = R1 @ ref.t
+    cos = ray_normal_cos(depth, K1, params.normal_px)
+    return DepthMap(ref.name, depth, K1, R_r, t_r, left, cos=cos, source=src.name)

@@ -79,6 +79,16 @@ def load_sfm_views(model_dir: Path, images_dir: Path, masks_dir: Path) -> list[V
     return views
 
 
+def load_sfm_points(model_dir: Path, max_error_px: float = 2.0, min_track: int = 3) -> np.ndarray:
+    """The SfM model's well-observed 3-D points (3 x N, the model's frame)."""
+    import pycolmap
+
+    rec = pycolmap.Reconstruction(str(model_dir))
+    pts = [p.xyz for p in rec.points3D.values()
+           if p.error <= max_error_px and p.track.length() >= min_track]
+    return np.asarray(pts, np.float64).reshape(-1, 3).T
+
+
 def depth_preview(dm: DepthMap) -> np.ndarray:
     """Colour-mapped depth (near = red), black where no depth."""
     d = dm.depth
@@ -107,8 +117,9 @@ def write_outputs(scan: ScanFolder, result: DenseResult, previews: int = 4) -> N
 def _run_builtin(scan: ScanFolder, cfg: DenseConfig) -> dict[str, Any]:
     t0 = time.perf_counter()
     views = load_sfm_views(scan.sfm_model_dir, scan.sfm_images_dir, scan.sfm_masks_dir)
+    sparse = load_sfm_points(scan.sfm_model_dir)
     load_s = time.perf_counter() - t0
-    result = reconstruct(views, builtin_params(cfg))
+    result = reconstruct(views, builtin_params(cfg), sparse)
     result.report["times_s"]["load_s"] = round(load_s, 2)
     write_outputs(scan, result)
     return result.report

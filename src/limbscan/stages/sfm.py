@@ -9,7 +9,7 @@ Mapping strategies, tried in turn until one registers enough frames and aligns
 within ``sfm.max_alignment_residual_mm``: COLMAP's incremental mapper; the same
 from the best initial pair (most verified inliers at a good viewing angle); the
 marker-map poses as starting poses (triangulation, then bundle adjustment of
-poses and points). The aligned model is then refined by ``sfm.refine``: by default
+poses and points). ``sfm.mapper: marker-poses`` tries the last one first. The aligned model is then refined by ``sfm.refine``: by default
 one bundle adjustment of all poses and points together with the marker corners
 each frame saw (03_markers/observations.json, the map's corners held).
 """
@@ -229,7 +229,7 @@ def _adjust_with_markers(scan: ScanFolder, cfg: SfmConfig, rec: pycolmap.Reconst
     observations = load_marker_observations(scan.marker_observations)
     _, corners = load_marker_corners(scan.marker_map)
     before = cs.marker_residuals(rec, observations, corners)
-    joint = cs.adjust_with_markers(rec, observations, corners, threads,
+    joint = cs.adjust_with_markers(rec, observations, corners, threads, rounds=cfg.corner_rounds,
                                    max_weight=cfg.corner_max_weight)
     cs.drop_weak_images(rec)
     residuals = list(cs.centre_residuals(rec, poses).values()) or [0.0]
@@ -338,6 +338,16 @@ def _map_and_align(
         chosen[2]["chosen"] = True
         return chosen, attempts
 
+    def from_poses(refine: bool) -> Any:
+        return lambda d: cs.map_from_poses(database, scan.sfm_images_dir, d, poses, threads,
+                                           cfg.seed, refine)
+
+    poses_first = cfg.mapper == "marker-poses" and forced is None
+    if poses_first:
+        # The marker-corner adjustment that follows refines poses and points together.
+        ok, clean = attempt("marker-poses", from_poses(refine=cfg.refine != "markers"))
+        if clean:
+            return best()
     first = "incremental" if forced is None else "incremental-forced-pair"
     if forced is not None:
         log.info("sfm: first attempt starts from %s", " + ".join(cfg.init_pair))
@@ -354,10 +364,10 @@ def _map_and_align(
                 database, scan.sfm_images_dir, d, threads, cfg.seed, pair))
             if clean:
                 return best()
-    log.info("sfm: %s from the marker-map poses",
-             "cross-checking" if good else "retrying")
-    attempt("marker-poses", lambda d: cs.map_from_poses(database, scan.sfm_images_dir, d,
-                                                        poses, threads, cfg.seed))
+    if not poses_first:
+        log.info("sfm: %s from the marker-map poses",
+                 "cross-checking" if good else "retrying")
+        attempt("marker-poses", from_poses(refine=True))
     if good:
         return best()
     raise _failure(cfg, tried, attempts, n_frames)
