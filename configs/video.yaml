@@ -5,6 +5,8 @@ frames:
 sfm:
   max_image_size: 1600
   matcher: poses
+  mapper: marker-poses     # triangulate from the marker-map poses, no incremental mapping
+                           # (tt-conical video: mapping 53 -> 5.5 s, centres 0.043 -> 0.045 mm)
   sift_first_octave: 0     # no 2x upsampling: extraction 3x faster on 1080p frames, same
                            # camera accuracy (bench: 86-frame 1080p clip, 111 s -> 37 s)
 dense:

@@ -2,7 +2,11 @@
 """Benchmark of stage D `sfm`: time and accuracy, exhaustive vs pose-based matching.
 
 For each synthetic scan it prepares the stage's inputs once, then runs the stage once
-per matcher on identical inputs and compares the model with the ground truth:
+per scheme on identical inputs and compares the model with the ground truth. Schemes
+(``--matchers``): ``exhaustive`` is the paper's path (every pair matched, COLMAP's
+incremental mapper); ``poses`` the cheaper one (pairs chosen from the marker-map poses'
+view overlap, the matches triangulated from those poses: ``sfm.mapper: marker-poses``);
+``sequential`` sequential matching with the incremental mapper. Figures:
 registered fraction, camera-centre error (median/max), scale error, distance of the
 sparse limb points to ``ground_truth/limb.ply``. The inputs (``--inputs``):
 
@@ -43,8 +47,18 @@ REAL_LIMB = ROOT.parent / "shared" / "data" / "limbs" / "tt_scan_ampscan.stl"
 PHANTOMS = ["tt-conical", "tt-cylindrical", "tf-aqua", "tf-ischial", f"mesh:{REAL_LIMB}"]
 CACHE = Path("/tmp/limbscan-cache")
 """Where rendered scans are cached (``--cache``)."""
+SCHEMES: dict[str, dict[str, Any]] = {
+    "exhaustive": {"matcher": "exhaustive", "mapper": "incremental"},
+    "poses": {"matcher": "poses", "mapper": "marker-poses"},
+    "sequential": {"matcher": "sequential", "mapper": "incremental"},
+}
+"""Stage D settings of each scheme (laid over the preset, under ``--set``)."""
 TARGETS = {"registered_fraction": 0.95, "centre_error_median_mm": 0.3, "centre_error_max_mm": 1.5,
            "scale_error_pct": 0.05, "limb_point_distance_median_mm": 0.2}
+
+ACCURACY = ("centre_error_median_mm", "centre_error_max_mm", "scale_error_pct",
+            "limb_point_distance_median_mm")
+"""Figures the cheaper scheme must match (within 10 %) relative to exhaustive."""
 
 log = logging.getLogger("bench_sfm")
 
@@ -182,7 +196,7 @@ def run_matcher(prepared: Path, matcher: str, preset: str, extra: dict[str, Any]
     from limbscan.scanfolder import ScanFolder
     from limbscan.stages.sfm import reconstruct_sparse
 
-    cfg = overlay(load_preset(preset), {"sfm": {"matcher": matcher, **extra}}, "bench")
+    cfg = overlay(load_preset(preset), {"sfm": {**SCHEMES[matcher], **extra}}, "bench")
     import dataclasses
     cfg = dataclasses.replace(cfg, runtime=RuntimeConfig(threads=threads))
     work = prepared.parent / f"work-{matcher}"
@@ -191,7 +205,7 @@ def run_matcher(prepared: Path, matcher: str, preset: str, extra: dict[str, Any]
     shutil.copytree(prepared, work, symlinks=True)
     inp = Path(json.loads((prepared / "input.json").read_text())["input"])
     scan = ScanFolder(inp, work)
-    row: dict[str, Any] = {"matcher": matcher, "overrides": extra}
+    row: dict[str, Any] = {"matcher": matcher, "overrides": {**SCHEMES[matcher], **extra}}
     t0 = time.perf_counter()
     try:
         with PeakMemory() as mem, scan.building("sfm"):
@@ -235,9 +249,13 @@ def markdown(results: list[dict[str, Any]]) -> str:
     for name, rows in by_scan.items():
         ex, po = rows.get("exhaustive"), rows.get("poses")
         if ex and po and ex.get("status") == po.get("status") == "ok":
-            lines.append(f"- {name}: poses matcher {ex['seconds'] / po['seconds']:.1f}x faster "
+            worse = {k: po[k] / ex[k] - 1 for k in ACCURACY if ex.get(k) and po.get(k) is not None}
+            within = all(v <= 0.10 for v in worse.values())
+            lines.append(f"- {name}: poses scheme {ex['seconds'] / po['seconds']:.1f}x faster "
                          f"than exhaustive (stage time), matching "
-                         f"{ex['timings_s']['match_s'] / po['timings_s']['match_s']:.1f}x faster")
+                         f"{ex['timings_s']['match_s'] / po['timings_s']['match_s']:.1f}x faster; "
+                         "accuracy " + ", ".join(f"{k} {v:+.0%}" for k, v in worse.items())
+                         + (" (within 10 %)" if within else " (NOT within 10 %)"))
     lines.append("")
     lines.append("Targets: " + ", ".join(f"{k} {'>=' if k == 'registered_fraction' else '<='} {v}"
                                          for k, v in TARGETS.items()))
@@ -252,7 +270,8 @@ def main() -> int:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--frames", type=int, default=0,
                     help="frames given to the stage (default: the preset's frames.target_frames)")
-    ap.add_argument("--matchers", nargs="+", default=["exhaustive", "poses"])
+    ap.add_argument("--matchers", nargs="+", default=["exhaustive", "poses"], choices=list(SCHEMES),
+                    help="schemes to compare (see above)")
     ap.add_argument("--test-scene", action="store_true",
                     help="use the tests' ray-cast scene instead of `limbscan synth` scans")
     ap.add_argument("--inputs", choices=["pipeline", "truth"], default="pipeline",

@@ -111,8 +111,11 @@ def test_sfm_end_to_end_metric_accuracy(rendered: Path, tmp_path: Path) -> None:
     assert rep["mean_reprojection_error_px"] < 1.0
     assert rep["alignment"]["residual_median_mm"] < 1.0
     joint = rep["marker_adjustment"]
-    assert joint["corner_points"] >= 40 and joint["rounds"] == 3
-    assert joint["history"][-1]["weight"] > 1  # corners are more precise than features
+    assert joint["corner_points"] >= 40 and 1 <= joint["rounds"] <= 3
+    last = joint["history"][-1]
+    assert last["weight"] > 1  # corners are more precise than features
+    settled = (last["feature_rms_px"] / last["corner_rms_px"]) ** 2
+    assert joint["rounds"] == 3 or abs(settled - last["weight"]) <= 0.25 * last["weight"] + 0.5
     assert joint["corner_rms_px"] < 0.2
     assert set(rep["timings_s"]) >= {"extract_s", "match_s", "total_s"}
     assert scan.sfm_plot.is_file() and scan.sfm_points.is_file()

@@ -451,7 +451,10 @@ def map_from_poses(
 
 
 def robust_ba_options(threads: int, loss_scale_px: float) -> pycolmap.BundleAdjustmentOptions:
-    """Bundle-adjustment options: intrinsics fixed, Cauchy loss of ``loss_scale_px``."""
+    """Bundle-adjustment options: intrinsics fixed, Cauchy loss of ``loss_scale_px``; the
+    solver stops when an iteration improves the cost by less than 1e-6 (Ceres' default;
+    COLMAP's 0 iterates to the gradient tolerance: on the tt-conical video the corner
+    adjustment took 21 s instead of 7 s for the same poses to 0.1 um)."""
     ba = pycolmap.BundleAdjustmentOptions()
     ba.refine_focal_length = False
     ba.refine_principal_point = False
@@ -460,6 +463,7 @@ def robust_ba_options(threads: int, loss_scale_px: float) -> pycolmap.BundleAdju
     ba.ceres.loss_function_type = pycolmap.LossFunctionType.CAUCHY
     ba.ceres.loss_function_scale = loss_scale_px
     ba.ceres.solver_options.num_threads = threads
+    ba.ceres.solver_options.function_tolerance = 1e-6
     return ba
 
 
@@ -578,9 +582,15 @@ def _add_marker_corners(rec: pycolmap.Reconstruction, observations: dict[str, di
     return ids
 
 
+def _rms(errors: np.ndarray, clip_px: float = 4.0) -> float:
+    """RMS of reprojection errors clipped at ``clip_px`` (1.0 when there are none)."""
+    return float(np.sqrt(np.mean(np.minimum(errors, clip_px) ** 2))) if len(errors) else 1.0
+
+
 def adjust_with_markers(rec: pycolmap.Reconstruction, observations: dict[str, dict[int, np.ndarray]],
                         corners_mm: dict[int, np.ndarray], threads: int, rounds: int = 3,
-                        max_weight: int = 64, loss_scale_px: float = 1.0) -> dict[str, Any]:
+                        max_weight: int = 64, loss_scale_px: float = 1.0,
+                        weight_tolerance: float = 0.25) -> dict[str, Any]:
     """Bundle-adjust all poses and points together with the marker corners each image saw.
 
     ``rec`` must already be in the marker frame (mm). The map's tag corners enter as
@@ -588,12 +598,21 @@ def adjust_with_markers(rec: pycolmap.Reconstruction, observations: dict[str, di
     features tie the frames to one another: a low frame that sees two grazing tags is
     placed by its features, and a frame with few features by its tags. COLMAP's
     bundle adjuster weighs every observation alike, so a corner observation is
-    entered ``w`` times, ``w = (feature RMS / corner RMS)^2`` from the previous
-    round's residuals (inverse-variance weighting of the two kinds; the first round
-    uses ``w = 1``). Cauchy loss, intrinsics fixed. ``rec``'s poses and points are
-    updated in place; its keypoints are left as they were."""
-    weight = 1
+    entered ``w`` times, ``w = (feature RMS / corner RMS)^2`` (inverse-variance
+    weighting of the two kinds), from the residuals of the model as given for the
+    first round and of the previous round after that; up to ``rounds`` rounds, ending
+    when the weight changes by less than ``weight_tolerance`` (a model triangulated
+    from the marker-map poses starts near the right weight and takes one round; an
+    incremental model, whose poses miss the corners by more, two). Cauchy loss,
+    intrinsics fixed. ``rec``'s poses and points are updated in place; its keypoints
+    are left as they were."""
+
+    def weight_of(f_rms: float, m_rms: float) -> int:
+        return int(np.clip(round((f_rms / max(m_rms, 1e-3)) ** 2), 1, max_weight))
+
+    weight = weight_of(_rms(_feature_residuals(rec)), _rms(marker_residuals(rec, observations, corners_mm)))
     history = []
+    corner_ids: list[int] = []
     for _ in range(rounds):
         work = pycolmap.Reconstruction(rec)
         corner_ids = _add_marker_corners(work, observations, corners_mm, weight)
@@ -616,14 +635,15 @@ def adjust_with_markers(rec: pycolmap.Reconstruction, observations: dict[str, di
             rec.frame(frame_id).rig_from_world = work.frame(frame_id).rig_from_world
         for point_id in rec.points3D:
             rec.point3D(point_id).xyz = work.point3D(point_id).xyz
-        feat = _feature_residuals(rec)
-        mark = marker_residuals(rec, observations, corners_mm)
-        f_rms = float(np.sqrt(np.mean(np.minimum(feat, 4.0) ** 2))) if len(feat) else 1.0
-        m_rms = float(np.sqrt(np.mean(np.minimum(mark, 4.0) ** 2))) if len(mark) else 1.0
+        f_rms = _rms(_feature_residuals(rec))
+        m_rms = _rms(marker_residuals(rec, observations, corners_mm))
         history.append({"weight": weight, "feature_rms_px": round(f_rms, 4),
                         "corner_rms_px": round(m_rms, 4),
                         "usable": bool(summary.is_solution_usable())})
-        weight = int(np.clip(round((f_rms / max(m_rms, 1e-3)) ** 2), 1, max_weight))
+        new = weight_of(f_rms, m_rms)
+        if abs(new - weight) <= weight_tolerance * weight:
+            break
+        weight = new
     return {"rounds": len(history), "corner_points": len(corner_ids), "history": history,
             "corner_rms_px": history[-1]["corner_rms_px"],
             "feature_rms_px": history[-1]["feature_rms_px"]}

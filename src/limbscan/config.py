@@ -182,8 +182,8 @@ class SfmConfig:
     marker corners then refines poses and points; no incremental registration). The other
     strategies stay as fallbacks."""
     corner_rounds: int = 3
-    """refine: markers: bundle adjustments, each weighting the corners by the previous
-    one's residuals (the first weighs corners and features alike)."""
+    """refine: markers: at most this many bundle adjustments, each weighting the corners
+    by the residuals before it; they end when the weight settles (within 25 %)."""
     min_registered_fraction: float = 0.8
     """A model registering fewer frames than this fraction is a failure."""
     max_alignment_residual_mm: float = 3.0

@@ -9,9 +9,10 @@ Mapping strategies, tried in turn until one registers enough frames and aligns
 within ``sfm.max_alignment_residual_mm``: COLMAP's incremental mapper; the same
 from the best initial pair (most verified inliers at a good viewing angle); the
 marker-map poses as starting poses (triangulation, then bundle adjustment of
-poses and points). ``sfm.mapper: marker-poses`` tries the last one first. The aligned model is then refined by ``sfm.refine``: by default
-one bundle adjustment of all poses and points together with the marker corners
-each frame saw (03_markers/observations.json, the map's corners held).
+poses and points); ``sfm.mapper: marker-poses`` tries the last one first. The
+aligned model is then refined by ``sfm.refine``: by default one bundle adjustment
+of all poses and points together with the marker corners each frame saw
+(03_markers/observations.json, the map's corners held).
 """
 
 from __future__ import annotations
