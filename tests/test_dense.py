@@ -131,9 +131,18 @@ def test_references_and_pairs(views: list[View]) -> None:
 
 
 # ------------------------------------------------------------------ built-in backend
-def test_builtin_reconstructs_scene_accurately(views: list[View]) -> None:
+@pytest.mark.parametrize("bounded", [False, True])
+def test_builtin_reconstructs_scene_accurately(views: list[View], bounded: bool) -> None:
+    """Without sparse points the depth search spans the object frame; with them (here 2000
+    noisy surface points standing in for SfM's) it is bounded by the limb's box."""
     params = BuiltinParams(num_views=12, carve_views=36, voxel_mm=1.0, limb_above_mm=8.0)
-    result = reconstruct(views, params)
+    sparse = None
+    if bounded:
+        rng = np.random.default_rng(5)
+        surface = ground_truth_mesh().vertices
+        sparse = (surface[rng.choice(len(surface), 2000)] + rng.normal(0, 0.3, (2000, 3))).T
+    result = reconstruct(views, params, sparse)
+    assert (result.report["search_box_mm"] is not None) == bounded
     mesh = result.mesh
     assert mesh.is_watertight
     gt = ground_truth_mesh()
