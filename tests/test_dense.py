@@ -201,13 +201,18 @@ def test_limb_roi_from_sparse_points() -> None:
     rng = np.random.default_rng(3)
     limb = rng.uniform([-40, -30, 10], [40, 30, 150], size=(400, 3))
     base = rng.uniform([-150, -150, -0.5], [150, 150, 0.5], size=(2000, 3))  # marker points
-    stray = np.array([[900.0, 0.0, 50.0]])  # one mismatched point far away
+    stray = np.array([[900.0, 0.0, 50.0], [-150, 90, 12], [120, -140, 9]])  # mismatches
     p = BuiltinParams(roi_margin_mm=25.0, limb_above_mm=8.0, z_min_mm=-2.0)
     box = limb_roi(np.vstack([limb, base, stray]).T, p)
     assert box is not None
     assert np.allclose(box.lo, [-65, -55, -2], atol=2) and np.allclose(box.hi, [65, 55, 175], atol=2)
     assert limb_roi(limb[:20].T, p) is None  # too few points: the search is not bounded
     assert limb_roi(None, p) is None
+    ring = np.column_stack([50 * np.cos(t := rng.uniform(0, 2 * np.pi, 300)), 50 * np.sin(t),
+                            rng.uniform(10, 150, 300)])
+    assert limb_roi(ring.T, p) is not None
+    one_side = ring[np.cos(t) > 0.2]  # points on one side only: it would cut the other off
+    assert limb_roi(one_side.T, p) is None
 
 
 def test_ray_normal_cos_of_planes() -> None:

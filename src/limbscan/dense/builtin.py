@@ -79,6 +79,7 @@ class BuiltinParams:
     """With sparse points, depths are searched in the box of those above ``limb_above_mm``
     grown by this margin (the base is cut at ``z_min_mm``)."""
     roi_min_points: int = 50
+    roi_max_gap_deg: float = 90.0
     search_radius_mm: float = 300.0
     object_radius_mm: float = 200.0
     search_height_mm: float = 600.0
@@ -166,13 +167,27 @@ def reconstruct(views: list[View], params: BuiltinParams | None = None,
 
 def limb_roi(sparse: FloatArray | None, p: BuiltinParams) -> Box | None:
     """The box that bounds the depth search: the sparse points above ``limb_above_mm``
-    (0.5-99.5 percentiles) grown by ``roi_margin_mm``, down to ``z_min_mm``; None with
-    fewer than ``roi_min_points`` such points."""
+    (those within 1.5x the 90th-percentile distance of their median axis; 0.5-99.5
+    percentiles) grown by ``roi_margin_mm``, down to ``z_min_mm``. None (an unbounded
+    search) with fewer than ``roi_min_points`` such points, or when they leave a gap wider
+    than ``roi_max_gap_deg`` around the limb (points on one side only would cut the other
+    side off)."""
     if sparse is None:
         return None
     pts = np.asarray(sparse, np.float64)
     pts = pts[:, np.isfinite(pts).all(axis=0) & (pts[2] > p.limb_above_mm)]
     if pts.shape[1] < p.roi_min_points:
+        log.info("dense: %d SfM points above the base, too few to bound the depth search",
+                 pts.shape[1])
+        return None
+    axis = np.median(pts[:2], axis=1)
+    r = np.hypot(pts[0] - axis[0], pts[1] - axis[1])
+    pts = pts[:, r <= 1.5 * np.percentile(r, 90)]  # mismatched points off the limb
+    az = np.sort(np.degrees(np.arctan2(pts[1] - axis[1], pts[0] - axis[0])))
+    gap = float(np.max(np.diff(np.concatenate([az, az[:1] + 360.0]))))
+    if gap > p.roi_max_gap_deg:
+        log.info("dense: the SfM points leave a %.0f deg gap around the limb; the depth "
+                 "search is not bounded", gap)
         return None
     lo, hi = np.percentile(pts, [0.5, 99.5], axis=1)
     m = p.roi_margin_mm
