@@ -65,6 +65,31 @@ def test_all_noisy_pooled_sd_is_sqrt2_sigma(sphere: trimesh.Trimesh) -> None:
     assert rep.pooled_sd_mm == pytest.approx(math.sqrt(2) * sigma, rel=0.05)
 
 
+def test_surface_figures_stay_inside_the_roi(sphere: trimesh.Trimesh) -> None:
+    """Repeats noisy only low on the limb (below the ROI's cut): with the ROI their noise
+    does not count (the per-vertex SD there is NaN); over the whole mesh it does."""
+    from limbscan.measurement import RoiSpec
+    from limbscan.validation.accuracy import CompareOptions
+    from limbscan.validation.repeatability import repeatability
+
+    def low_noise(seed: int) -> trimesh.Trimesh:
+        rng = np.random.default_rng(seed)
+        out = sphere.copy()
+        low = (sphere.vertices[:, 2] < 40.0)[:, None]
+        noise = rng.normal(0.0, 1.0, (len(sphere.vertices), 1))
+        out.vertices = sphere.vertices + low * sphere.vertex_normals * noise
+        return out
+
+    meshes = [sphere.copy()] + [low_noise(s) for s in range(4)]
+    names = [f"rep{i}" for i in range(5)]
+    whole = repeatability(meshes, names, options=CompareOptions(align=False))
+    roi = repeatability(meshes, names, options=CompareOptions(align=False, roi=RoiSpec(height_mm=50.0)))
+    assert whole.surface.pooled_sd_mm > 0.3
+    assert roi.surface.pooled_sd_mm < 0.02
+    sd, z = roi.surface.per_vertex_sd_mm, roi.medoid.vertices[:, 2]
+    assert np.isnan(sd[z < 49.0]).all() and np.isfinite(sd[z > 51.0]).all()
+
+
 def test_bias_and_mdc_known_values() -> None:
     ref = 1000.0
     vols = [1010.0, 1000.0, 1020.0, 1010.0]

@@ -10,12 +10,14 @@ from __future__ import annotations
 
 import logging
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 import trimesh
 
+from limbscan import measurement
 from limbscan.logs import progress
 from limbscan.validation.metrics import Surface, radial_errors
 from limbscan.validation.registration import Registration, identity_registration, register
@@ -107,12 +109,15 @@ def _row_iqr_p95(d: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 
 def surface_repeatability(
-    meshes: list[trimesh.Trimesh], align: bool = True, max_distance_mm: float = 10.0
+    meshes: list[trimesh.Trimesh], align: bool = True, max_distance_mm: float = 10.0,
+    region: Callable[[trimesh.Trimesh], np.ndarray] | None = None,
 ) -> tuple[SurfaceRepeatability, list[trimesh.Trimesh]]:
     """Per-vertex and pooled repeatability of ``meshes`` (at least 3 repeats).
 
     With ``align`` the repeats are first registered onto the first one, and again onto
-    the medoid. Returns the result and the (aligned) meshes."""
+    the medoid. ``region`` (medoid -> boolean per vertex, e.g. its ROI) restricts the
+    figures to those medoid vertices; the others get NaN. Returns the result and the
+    (aligned) meshes."""
     if len(meshes) < 3:
         raise ValueError("repeatability needs at least 3 repeated meshes")
     work = [m.copy() for m in meshes]
@@ -130,8 +135,9 @@ def surface_repeatability(
         m.apply_transform(r.transform)
         regs.append(r)
     origin = ref.bounds.mean(axis=0)
-    pts = np.asarray(ref.vertices, dtype=np.float64)
-    nrm = np.asarray(ref.vertex_normals, dtype=np.float64)
+    inside = np.ones(len(ref.vertices), bool) if region is None else np.asarray(region(ref), bool)
+    pts = np.asarray(ref.vertices, dtype=np.float64)[inside]
+    nrm = np.asarray(ref.vertex_normals, dtype=np.float64)[inside]
     cols = []
     for i, m in enumerate(progress(work, "distances from the medoid")):
         if i == idx:
@@ -140,13 +146,15 @@ def surface_repeatability(
     d = np.stack(cols, axis=1)  # vertices x (N-1)
     finite = np.isfinite(d)
     enough = finite.sum(axis=1) >= 2
-    sd = np.full(len(pts), np.nan)
-    iqr = np.full(len(pts), np.nan)
-    p95 = np.full(len(pts), np.nan)
+    sd_in = np.full(len(pts), np.nan)
+    iqr_in = np.full(len(pts), np.nan)
+    p95_in = np.full(len(pts), np.nan)
     if enough.any():
         de = d[enough]
-        sd[enough] = np.nanstd(de, axis=1, ddof=1)
-        iqr[enough], p95[enough] = _row_iqr_p95(de)
+        sd_in[enough] = np.nanstd(de, axis=1, ddof=1)
+        iqr_in[enough], p95_in[enough] = _row_iqr_p95(de)
+    sd, iqr, p95 = (np.full(len(ref.vertices), np.nan) for _ in range(3))
+    sd[inside], iqr[inside], p95[inside] = sd_in, iqr_in, p95_in
     pooled = d[finite]
     pooled_sd = float(np.std(pooled, ddof=1)) if len(pooled) > 1 else float("nan")
     result = SurfaceRepeatability(
@@ -157,7 +165,7 @@ def surface_repeatability(
         per_vertex_sd_mm=sd,
         per_vertex_iqr_mm=iqr,
         per_vertex_p95_mm=p95,
-        matched_fraction=float(finite.mean()),
+        matched_fraction=float(finite.mean()) if finite.size else 0.0,
         registrations=regs,
     )
     return result, work
@@ -255,8 +263,8 @@ def repeatability(
     reference_name: str | None = None,
     options: Any = None,
 ) -> Repeatability:
-    """Surface repeatability (medoid, per-vertex SD/IQR/P95, pooled SD, MDC) plus volume
-    and perimeter bias/MDC of repeated scans.
+    """Surface repeatability (medoid, per-vertex SD/IQR/P95, pooled SD, MDC) inside the ROI
+    of the medoid, plus volume and perimeter bias/MDC of repeated scans.
 
     ``options`` is a :class:`limbscan.validation.accuracy.CompareOptions` (ROI, axis,
     slices, alignment). Volumes and perimeters are measured like ``limbscan compare``:
@@ -266,10 +274,22 @@ def repeatability(
     from limbscan.validation.accuracy import CompareOptions, compare_meshes
 
     opts: CompareOptions = options or CompareOptions()
-    surf, aligned = surface_repeatability(meshes, align=opts.align, max_distance_mm=opts.max_distance_mm)
+    warnings: list[str] = []
+
+    def in_roi(med: trimesh.Trimesh) -> np.ndarray:
+        """The medoid's vertices inside the ROI (all of them when it cannot be cut)."""
+        try:
+            cut = measurement.cut_roi_axial(med, opts.roi, opts.axis)
+        except InputError as exc:
+            warnings.append(f"surface repeatability over the whole medoid: {exc.one_line()}")
+            return np.ones(len(med.vertices), bool)
+        z = trimesh.transform_points(med.vertices, cut.frame)[:, 2]
+        return np.asarray(z >= cut.cut_height_mm - 1e-6)
+
+    surf, aligned = surface_repeatability(meshes, align=opts.align, max_distance_mm=opts.max_distance_mm,
+                                          region=in_roi)
     med = aligned[surf.medoid_index]
     base, base_name = (reference, reference_name or "reference") if reference is not None else (med, "medoid")
-    warnings: list[str] = []
     volumes: list[float | None] = []
     perims: list[float | None] = []
     ref_vol: float | None = None
