@@ -70,6 +70,9 @@ class BuiltinParams:
     spread_fill_only: bool = False
     """The filter only fills voxels that no depth map observed (False: smooths all)."""
     spread_sigma: float = 1.2
+    min_weight: float = 0.01
+    """Voxels whose (filtered) weight is below this fraction of one full-weight depth are
+    unseen: the silhouettes decide them."""
     """Gaussian filter of this sigma (voxels, cut at ``spread_voxels``); 0: a box filter."""
     band_in_mm: float = 12.0
     silhouette_margin_px: float = 1.0
@@ -318,8 +321,13 @@ def fuse_depths(st: DepthStage, p: BuiltinParams) -> DenseResult:
     hull_d = sil.distance(act, cutoff=trunc)
     tsdf, weight = spread(act, p.voxel_mm, tsdf, weight, p.spread_voxels, p.spread_fill_only,
                           p.spread_sigma)
+    # A voxel at the fringe of the depths' reach holds the filtered value of a few far
+    # neighbours; below min_weight of one depth's weight it counts as unseen (a fringe
+    # value of the wrong sign made a 10 mm pocket inside tt-conical's foot).
+    unit = float((2 * p.spread_voxels + 1) ** 3) if p.spread_voxels > 0 and not p.spread_fill_only else 1.0
+    seen = weight > p.min_weight * unit
     box_d = box.distance(act)
-    fused = np.where(weight > 0, tsdf, np.minimum(hull_d, trunc)).astype(np.float32)
+    fused = np.where(seen, tsdf, np.minimum(hull_d, trunc)).astype(np.float32)
     sdf_act = np.maximum(np.maximum(fused, hull_d), box_d)
     # Nothing is carved deeper than the band: keeps the surface closed inside the volume.
     deep = (hull_d < -p.band_in_mm) & (act[2] > sil.z_split)
