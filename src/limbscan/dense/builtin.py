@@ -70,10 +70,10 @@ class BuiltinParams:
     spread_fill_only: bool = False
     """The filter only fills voxels that no depth map observed (False: smooths all)."""
     spread_sigma: float = 1.2
+    """Gaussian filter of this sigma (voxels, cut at ``spread_voxels``); 0: a box filter."""
     min_weight: float = 0.01
     """Voxels whose (filtered) weight is below this fraction of one full-weight depth are
     unseen: the silhouettes decide them."""
-    """Gaussian filter of this sigma (voxels, cut at ``spread_voxels``); 0: a box filter."""
     band_in_mm: float = 12.0
     silhouette_margin_px: float = 1.0
     z_min_mm: float = -2.0
@@ -82,7 +82,9 @@ class BuiltinParams:
     """With sparse points, depths are searched in the box of those above ``limb_above_mm``
     grown by this margin (the base is cut at ``z_min_mm``)."""
     roi_min_points: int = 50
+    """Fewer sparse points above the base leave the depth search unbounded."""
     roi_max_gap_deg: float = 90.0
+    """So does a wider gap in the points' azimuths around the limb (one side only)."""
     search_radius_mm: float = 300.0
     object_radius_mm: float = 200.0
     search_height_mm: float = 600.0
