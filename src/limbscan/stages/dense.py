@@ -11,7 +11,7 @@ import logging
 import shutil
 import time
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import cv2
 import numpy as np
@@ -29,6 +29,9 @@ from limbscan.logs import progress
 from limbscan.runner import PeakMemory
 from limbscan.scanfolder import ScanFolder
 
+if TYPE_CHECKING:
+    import pycolmap
+
 log = logging.getLogger(__name__)
 
 
@@ -41,13 +44,19 @@ def builtin_params(cfg: DenseConfig) -> BuiltinParams:
                          silhouette_margin_px=cfg.silhouette_margin_px, z_min_mm=cfg.z_min_mm)
 
 
-def load_sfm_views(model_dir: Path, images_dir: Path, masks_dir: Path) -> list[View]:
-    """The registered images of a COLMAP model as :class:`View` objects (PINHOLE cameras)."""
+def read_sfm_model(model_dir: Path) -> pycolmap.Reconstruction:
+    """The COLMAP model of stage D (a one-line error when it is missing)."""
     import pycolmap
 
     if not model_dir.is_dir():
         raise InputError(f"no SfM model at {model_dir}", "run the sfm stage first (--from sfm)")
-    rec = pycolmap.Reconstruction(str(model_dir))
+    return pycolmap.Reconstruction(str(model_dir))
+
+
+def load_sfm_views(rec: pycolmap.Reconstruction, model_dir: Path, images_dir: Path,
+                   masks_dir: Path) -> list[View]:
+    """The registered images of the COLMAP model ``rec`` (read from ``model_dir``) as
+    :class:`View` objects (PINHOLE cameras)."""
     images = sorted(rec.images.values(), key=lambda im: im.name)
     images = [im for im in images if im.has_pose]
     if not images:
@@ -79,11 +88,9 @@ def load_sfm_views(model_dir: Path, images_dir: Path, masks_dir: Path) -> list[V
     return views
 
 
-def load_sfm_points(model_dir: Path, max_error_px: float = 2.0, min_track: int = 3) -> np.ndarray:
+def sfm_points(rec: pycolmap.Reconstruction, max_error_px: float = 2.0, min_track: int = 3
+               ) -> np.ndarray:
     """The SfM model's well-observed 3-D points (3 x N, the model's frame)."""
-    import pycolmap
-
-    rec = pycolmap.Reconstruction(str(model_dir))
     pts = [p.xyz for p in rec.points3D.values()
            if p.error <= max_error_px and p.track.length() >= min_track]
     return np.asarray(pts, np.float64).reshape(-1, 3).T
@@ -116,8 +123,9 @@ def write_outputs(scan: ScanFolder, result: DenseResult, previews: int = 4) -> N
 
 def _run_builtin(scan: ScanFolder, cfg: DenseConfig) -> dict[str, Any]:
     t0 = time.perf_counter()
-    views = load_sfm_views(scan.sfm_model_dir, scan.sfm_images_dir, scan.sfm_masks_dir)
-    sparse = load_sfm_points(scan.sfm_model_dir)
+    rec = read_sfm_model(scan.sfm_model_dir)
+    views = load_sfm_views(rec, scan.sfm_model_dir, scan.sfm_images_dir, scan.sfm_masks_dir)
+    sparse = sfm_points(rec)
     load_s = time.perf_counter() - t0
     result = reconstruct(views, builtin_params(cfg), sparse)
     result.report["times_s"]["load_s"] = round(load_s, 2)
