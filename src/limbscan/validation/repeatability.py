@@ -146,15 +146,12 @@ def surface_repeatability(
     d = np.stack(cols, axis=1)  # vertices x (N-1)
     finite = np.isfinite(d)
     enough = finite.sum(axis=1) >= 2
-    sd_in = np.full(len(pts), np.nan)
-    iqr_in = np.full(len(pts), np.nan)
-    p95_in = np.full(len(pts), np.nan)
+    sd, iqr, p95 = (np.full(len(ref.vertices), np.nan) for _ in range(3))
     if enough.any():
         de = d[enough]
-        sd_in[enough] = np.nanstd(de, axis=1, ddof=1)
-        iqr_in[enough], p95_in[enough] = _row_iqr_p95(de)
-    sd, iqr, p95 = (np.full(len(ref.vertices), np.nan) for _ in range(3))
-    sd[inside], iqr[inside], p95[inside] = sd_in, iqr_in, p95_in
+        rows = np.flatnonzero(inside)[enough]  # medoid vertex of each evaluated row
+        sd[rows] = np.nanstd(de, axis=1, ddof=1)
+        iqr[rows], p95[rows] = _row_iqr_p95(de)
     pooled = d[finite]
     pooled_sd = float(np.std(pooled, ddof=1)) if len(pooled) > 1 else float("nan")
     result = SurfaceRepeatability(
