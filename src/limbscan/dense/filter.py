@@ -13,9 +13,9 @@ def pixel_index(u: F32, v: F32, w: int, h: int) -> tuple[NDArray[np.intp], NDArr
     """Flat index of the nearest pixel (0 where outside) and the inside flags."""
     ui = np.rint(u)
     vi = np.rint(v)
-    with np.errstate(invalid="ignore"):
+    with np.errstate(invalid="ignore"):  # points at the camera centre project to NaN
         inside = (ui >= 0) & (vi >= 0) & (ui <= w - 1) & (vi <= h - 1)
-    flat = np.where(inside, vi * w + ui, 0).astype(np.intp)
+        flat = np.where(inside, vi * w + ui, 0).astype(np.intp)
     return flat, inside
 
 
