@@ -90,6 +90,34 @@ def test_surface_figures_stay_inside_the_roi(sphere: trimesh.Trimesh) -> None:
     assert np.isnan(sd[z < 49.0]).all() and np.isfinite(sd[z > 51.0]).all()
 
 
+def test_open_medoid_keeps_the_roi(sphere: trimesh.Trimesh) -> None:
+    """An open mesh (a hole low on the limb) still gets its ROI: the cut is placed without
+    closing the mesh (the cut-and-cap route fell back to the whole mesh)."""
+    from limbscan.measurement import RoiSpec
+    from limbscan.validation.accuracy import CompareOptions
+    from limbscan.validation.repeatability import repeatability
+
+    low = (sphere.vertices[:, 2] < 40.0)[:, None]
+
+    def low_noise(seed: int) -> trimesh.Trimesh:
+        noise = np.random.default_rng(seed).normal(0.0, 1.0, (len(sphere.vertices), 1))
+        out = sphere.copy()
+        out.vertices = sphere.vertices + low * sphere.vertex_normals * noise
+        return out
+
+    def holed(m: trimesh.Trimesh) -> trimesh.Trimesh:
+        out = m.copy()
+        out.update_faces(m.triangles_center[:, 2] > 15.0)
+        return out
+
+    meshes = [holed(sphere)] + [holed(low_noise(s)) for s in range(4)]
+    assert not meshes[0].is_watertight
+    roi = repeatability(meshes, [f"rep{i}" for i in range(5)],
+                        options=CompareOptions(align=False, roi=RoiSpec(height_mm=50.0)))
+    assert roi.surface.pooled_sd_mm < 0.02
+    assert not any("whole medoid" in w for w in roi.warnings)
+
+
 def test_bias_and_mdc_known_values() -> None:
     ref = 1000.0
     vols = [1010.0, 1000.0, 1020.0, 1010.0]

@@ -215,3 +215,32 @@ def test_bad_scans_become_warnings(study: Path) -> None:
     assert sorted(r["scan"] for r in summary["scans"]) == ["v0", "v1", "v2"]
     text = " ".join(summary["warnings"])
     assert "missing.ply" in text and "units mismatch" in text and "--test-scale" not in text
+
+
+def test_study_surface_repeatability_inside_the_roi(tmp_path: Path) -> None:
+    """Repeats noisy only below the ROI's cut: the group's pooled SD and MDC count the ROI
+    only (like ``limbscan repeatability``); without a ROI cut the noise shows."""
+    ref = trimesh.creation.icosphere(subdivisions=5, radius=50.0)
+    ref.apply_translation([0.0, 0.0, 60.0])
+    ref.export(tmp_path / "ref.ply")
+    rows: list[dict[str, object]] = [
+        {"scan": "ref", "mesh": "ref.ply", "limb_model": "sphere", "modality": "reference", "repeat": ""}
+    ]
+    low = (ref.vertices[:, 2] < 40.0)[:, None]
+    for r in range(4):
+        noise = np.random.default_rng(r).normal(0, 1.0, (len(ref.vertices), 1))
+        t = ref.copy()
+        t.vertices = ref.vertices + low * ref.vertex_normals * noise
+        t.export(tmp_path / f"rep{r}.ply")
+        rows.append({"scan": f"rep{r}", "mesh": f"rep{r}.ply", "limb_model": "sphere",
+                     "modality": "video", "repeat": r})
+    with open(tmp_path / "study.csv", "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=list(rows[0]))
+        w.writeheader()
+        w.writerows(rows)
+    table = str(tmp_path / "study.csv")
+    assert main(["study", table, "--out", str(tmp_path / "roi"), "--no-align", "--roi-height", "50"]) == 0
+    assert main(["study", table, "--out", str(tmp_path / "whole"), "--no-align"]) == 0
+    roi = json.loads((tmp_path / "roi" / "study.json").read_text())["groups"][0]
+    whole = json.loads((tmp_path / "whole" / "study.json").read_text())["groups"][0]
+    assert roi["pooled_sd_mm"] < 0.02 < 0.3 < whole["pooled_sd_mm"]

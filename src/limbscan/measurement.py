@@ -654,6 +654,22 @@ def cut_roi_axial(mesh: trimesh.Trimesh, roi: RoiSpec, axis: Axis = "base-normal
     return RoiCut(roi_mesh, T, cut_h, zmax, n_cap)
 
 
+def roi_vertex_mask(mesh: trimesh.Trimesh, roi: RoiSpec, axis: Axis = "base-normal",
+                    frame: np.ndarray | None = None) -> np.ndarray:
+    """Boolean per vertex: inside the ROI (at or above the cut plane). Unlike
+    :func:`cut_roi_axial` the mesh need not be closed: this only places the cut.
+
+    Raises :class:`InputError` for a ROI the mesh cannot hold (see :func:`cut_roi`)."""
+    T = limb_frame(mesh, axis) if frame is None else np.asarray(frame, dtype=np.float64)
+    mesh_ax = _to_frame(mesh, T)
+    cut = _cut_height(mesh_ax, roi, T, axis, distal_height(mesh_ax))
+    z = mesh_ax.vertices[:, 2]
+    if cut is None:
+        return np.ones(len(z), bool)
+    scale = float(np.ptp(mesh_ax.vertices, axis=0).max())
+    return np.asarray(z >= _plane_offset(z, cut, scale) - 1e-6)
+
+
 def cut_roi(mesh: trimesh.Trimesh, roi: RoiSpec, axis: Axis = "base-normal",
             frame: np.ndarray | None = None) -> trimesh.Trimesh:
     """The ROI part from the distal end to the cut plane, capped (watertight), in the

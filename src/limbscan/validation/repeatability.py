@@ -206,6 +206,22 @@ def bias_and_mdc(values: list[float], reference: float | None) -> dict[str, floa
     return {"bias_pct": None, "mdc_pct": mdc95(sd), "sd_pct": sd, "mean": float(v.mean())}
 
 
+def roi_region(options: Any, warnings: list[str]) -> Callable[[trimesh.Trimesh], np.ndarray]:
+    """``region`` for :func:`surface_repeatability`: the medoid's vertices inside the ROI
+    of ``options`` (a ``CompareOptions``); all of them, with a warning appended to
+    ``warnings``, when the ROI does not fit the medoid."""
+    from limbscan.errors import InputError
+
+    def in_roi(med: trimesh.Trimesh) -> np.ndarray:
+        try:
+            return measurement.roi_vertex_mask(med, options.roi, options.axis)
+        except InputError as exc:
+            warnings.append(f"surface repeatability over the whole medoid: {exc.one_line()}")
+            return np.ones(len(med.vertices), bool)
+
+    return in_roi
+
+
 @dataclass
 class Repeatability:
     """Everything ``limbscan repeatability`` reports."""
@@ -273,18 +289,8 @@ def repeatability(
     opts: CompareOptions = options or CompareOptions()
     warnings: list[str] = []
 
-    def in_roi(med: trimesh.Trimesh) -> np.ndarray:
-        """The medoid's vertices inside the ROI (all of them when it cannot be cut)."""
-        try:
-            cut = measurement.cut_roi_axial(med, opts.roi, opts.axis)
-        except InputError as exc:
-            warnings.append(f"surface repeatability over the whole medoid: {exc.one_line()}")
-            return np.ones(len(med.vertices), bool)
-        z = trimesh.transform_points(med.vertices, cut.frame)[:, 2]
-        return np.asarray(z >= cut.cut_height_mm - 1e-6)
-
     surf, aligned = surface_repeatability(meshes, align=opts.align, max_distance_mm=opts.max_distance_mm,
-                                          region=in_roi)
+                                          region=roi_region(opts, warnings))
     med = aligned[surf.medoid_index]
     base, base_name = (reference, reference_name or "reference") if reference is not None else (med, "medoid")
     volumes: list[float | None] = []

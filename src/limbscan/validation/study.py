@@ -58,7 +58,12 @@ from limbscan.logs import progress
 from limbscan.validation.accuracy import CompareOptions, compare_meshes
 from limbscan.validation.meshes import load_mesh
 from limbscan.validation.render import box_plots, render_views
-from limbscan.validation.repeatability import bias_and_mdc, errors_bias_and_mdc, surface_repeatability
+from limbscan.validation.repeatability import (
+    bias_and_mdc,
+    errors_bias_and_mdc,
+    roi_region,
+    surface_repeatability,
+)
 from limbscan.validation.thresholds import ACCURACY_THRESHOLDS, BIAS_LIMIT_PCT, MDC_LIMIT_PCT
 
 log = logging.getLogger(__name__)
@@ -314,7 +319,10 @@ def run_study(table: StudyTable, out: Path, options: CompareOptions, repeat_min:
         }
         if len(aligned) >= repeat_min:
             try:
-                surf, _ = surface_repeatability(aligned, align=False, max_distance_mm=options.max_distance_mm)
+                group_warnings: list[str] = []
+                surf, _ = surface_repeatability(aligned, align=False, max_distance_mm=options.max_distance_mm,
+                                                region=roi_region(options, group_warnings))
+                warnings.extend(f"{modality}/{model}: {w}" for w in group_warnings)
                 sj = surf.to_json()
                 sd = surf.per_vertex_sd_mm
                 png = render_views(
