@@ -331,3 +331,40 @@ def test_prepare_images_links_undistorted_frames(tmp_path: Path) -> None:
     cam = CameraIntrinsics("PINHOLE", 8, 8, 10.0, 10.0, 3.5, 3.5)
     cs.prepare_images([src], [src], cam, tmp_path / "images", tmp_path / "masks")
     assert (tmp_path / "images" / src.name).read_bytes() == src.read_bytes()
+
+
+def test_blank_background_keeps_the_keypoints_inside_the_mask(tmp_path: Path) -> None:
+    """Grey beyond the margin, the image untouched within it; COLMAP's SIFT on the blanked
+    copy finds (almost) the same keypoints inside the mask."""
+    rng = np.random.default_rng(3)
+    texture = cv2.resize(rng.integers(0, 256, (60, 80), dtype=np.uint8), (640, 480),
+                         interpolation=cv2.INTER_CUBIC)
+    img = cv2.GaussianBlur(texture, (0, 0), 1.0)
+    mask = np.zeros((480, 640), np.uint8)
+    cv2.circle(mask, (320, 240), 120, 255, -1)
+    for d in ("images", "masks"):
+        (tmp_path / d).mkdir()
+    name = "frame_000000.png"
+    cv2.imwrite(str(tmp_path / "images" / name), img)
+    cv2.imwrite(str(tmp_path / "masks" / name), mask)
+    cs.blank_background(tmp_path / "images", tmp_path / "masks", [name], tmp_path / "blank", 16, 2)
+    out = np.asarray(cv2.imread(str(tmp_path / "blank" / name), cv2.IMREAD_GRAYSCALE))
+    r = np.hypot(*np.meshgrid(np.arange(640) - 320, np.arange(480) - 240))
+    assert np.array_equal(out[r <= 135], img[r <= 135])
+    assert (out[r >= 138] == 128).all()
+
+    def keypoints(folder: str) -> np.ndarray:
+        db = tmp_path / f"{folder}.db"
+        masks = tmp_path / f"colmap_masks_{folder}"
+        masks.mkdir()
+        cv2.imwrite(str(masks / f"{name}.png"), mask)
+        cam = CameraIntrinsics("PINHOLE", 640, 480, 500.0, 500.0, 319.5, 239.5)
+        cs.extract_features(db, tmp_path / folder, [name], masks, cam, 640, 8192, 1, first_octave=0)
+        with pycolmap.Database.open(db) as database:
+            return np.asarray(database.read_keypoints(1))[:, :2]
+
+    full, blank = keypoints("images"), keypoints("blank")
+    assert len(full) > 100
+    assert abs(len(blank) - len(full)) <= 0.02 * len(full)
+    d = np.linalg.norm(full[:, None] - blank[None], axis=-1).min(axis=1)
+    assert np.mean(d < 0.05) > 0.95

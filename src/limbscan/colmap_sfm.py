@@ -5,6 +5,8 @@ over pycolmap's options objects:
 
 * :func:`prepare_images` – the PINHOLE images (and masks) COLMAP sees: links to the
   frames, or cv2-undistorted copies when ``camera.yaml`` has distortion;
+* :func:`blank_background` – copies of those images with the background (beyond a
+  margin around the mask) set to grey, for SIFT: no keypoints there to describe and drop;
 * :func:`extract_features` – SIFT with the foreground masks, one shared camera whose
   intrinsics stay fixed;
 * :func:`match_features` – exhaustive, pose-based pairs (from the marker-map
@@ -31,6 +33,7 @@ import os
 import shutil
 import tempfile
 from collections.abc import Iterator, Sequence
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -150,6 +153,34 @@ def prepare_images(
 
 
 # --------------------------------------------------------------------------- features
+
+
+def blank_background(images_dir: Path, masks_dir: Path, names: Sequence[str], dst: Path,
+                     margin_px: int, threads: int) -> None:
+    """Write ``dst/<name>``: the image with every pixel farther than ``margin_px`` from its
+    mask set to mid grey (lossless PNG).
+
+    COLMAP's CPU SIFT describes every keypoint it detects and drops the masked ones only
+    afterwards; on a textured room most of them lie in the background. On grey there are
+    none, and the margin keeps the real surroundings in the descriptors of keypoints near
+    the mask's edge (1080p video frames: extraction about 2x faster, the same keypoints
+    inside the mask)."""
+    dst.mkdir(parents=True, exist_ok=True)
+    kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * margin_px + 1, 2 * margin_px + 1))
+
+    def one(name: str) -> None:
+        img = cv2.imread(str(images_dir / name), cv2.IMREAD_UNCHANGED)
+        msk = cv2.imread(str(masks_dir / name), cv2.IMREAD_GRAYSCALE)
+        if img is None or msk is None:
+            raise OSError(f"cannot read {images_dir / name if img is None else masks_dir / name}")
+        keep = cv2.dilate((msk > 127).astype(np.uint8), kernel) > 0
+        grey = 128 if img.dtype == np.uint8 else int(np.iinfo(img.dtype).max) // 2 + 1
+        img[~keep] = grey
+        if not cv2.imwrite(str(dst / name), img, [cv2.IMWRITE_PNG_COMPRESSION, 1]):
+            raise OSError(f"cannot write {dst / name}")
+
+    with ThreadPoolExecutor(max(1, threads)) as pool:
+        list(pool.map(one, names))
 
 
 def extract_features(

@@ -172,6 +172,11 @@ class SfmConfig:
     """First octave of the SIFT scale space: -1 (COLMAP's default) doubles the image first,
     which finds the finest features and takes most of the extraction time; 0 starts at the
     image's own resolution (large frames have features enough)."""
+    blank_background_px: int = 16
+    """SIFT sees the images with every pixel farther than this from the mask set to grey
+    (COLMAP's CPU SIFT describes all the keypoints it finds and drops masked ones only
+    afterwards: on a textured room that is most of the extraction time); -1 extracts from
+    the images as they are. Matching, mapping and the dense stage use the real images."""
     matcher: Literal["exhaustive", "poses", "sequential"] = "poses"
     """exhaustive (all pairs), poses (pairs from marker-map view overlap) or sequential."""
     pose_neighbours: int = 20

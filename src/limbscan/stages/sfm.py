@@ -119,9 +119,14 @@ def reconstruct_sparse(scan: ScanFolder, config: PipelineConfig, scan_input: Sca
         timings["prepare_s"] = time.perf_counter() - t0
 
         t = time.perf_counter()
-        with tempfile.TemporaryDirectory(dir=out, prefix=".masks_colmap") as tmp:
-            export_masks_colmap(scan.sfm_masks_dir, Path(tmp))
-            cs.extract_features(database, scan.sfm_images_dir, names, Path(tmp), pinhole,
+        with tempfile.TemporaryDirectory(dir=out, prefix=".sift_input") as tmp:
+            masks_colmap, images = Path(tmp) / "masks", scan.sfm_images_dir
+            export_masks_colmap(scan.sfm_masks_dir, masks_colmap)
+            if cfg.blank_background_px >= 0:
+                images = Path(tmp) / "images"
+                cs.blank_background(scan.sfm_images_dir, scan.sfm_masks_dir, names, images,
+                                    cfg.blank_background_px, threads)
+            cs.extract_features(database, images, names, masks_colmap, pinhole,
                                 cfg.max_image_size, cfg.max_num_features, threads,
                                 cfg.sift_peak_threshold, cfg.sift_first_octave)
         timings["extract_s"] = time.perf_counter() - t
