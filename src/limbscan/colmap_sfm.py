@@ -174,7 +174,7 @@ def blank_background(images_dir: Path, masks_dir: Path, names: Sequence[str], ds
         if img is None or msk is None:
             raise OSError(f"cannot read {images_dir / name if img is None else masks_dir / name}")
         keep = cv2.dilate((msk > 127).astype(np.uint8), kernel) > 0
-        grey = 128 if img.dtype == np.uint8 else int(np.iinfo(img.dtype).max) // 2 + 1
+        grey = 128 if img.dtype == np.uint8 else 32768  # 8- or 16-bit frames
         img[~keep] = grey
         if not cv2.imwrite(str(dst / name), img, [cv2.IMWRITE_PNG_COMPRESSION, 1]):
             raise OSError(f"cannot write {dst / name}")
