@@ -9,6 +9,7 @@ reference (they share the marker frame, so ``--no-align``) inside the scan's ROI
 Writes ``<out>/repeatability_<phantom>.json`` (the command's figures).
 
     .venv/bin/python scripts/bench_repeatability.py --phantom tt-conical --repeats 5 --out bench
+    .venv/bin/python scripts/bench_repeatability.py --preset video --duration 30 --out bench
 """
 
 from __future__ import annotations
@@ -28,17 +29,21 @@ def main() -> int:
     ap.add_argument("--phantom", default="tt-conical")
     ap.add_argument("--preset", default="ci")
     ap.add_argument("--repeats", type=int, default=5)
+    ap.add_argument("--duration", type=float, default=None,
+                    help="video path length (s) passed to limbscan synth (default: the preset's)")
     ap.add_argument("--out", type=Path, default=Path("bench"))
     args = ap.parse_args()
     meshes: list[str] = []
     scans: list[Path] = []
     t0 = time.perf_counter()
     for seed in range(args.repeats):
-        scan = args.out / "cache" / f"{args.phantom}-{args.preset}-{seed}"
-        work = args.out / "work" / f"{args.phantom}-{args.preset}-{seed}"
+        tag = f"{args.phantom}-{args.preset}" + (f"-{args.duration:g}s" if args.duration else "")
+        scan = args.out / "cache" / f"{tag}-{seed}"
+        work = args.out / "work" / f"{tag}-{seed}"
         if not (scan / "ground_truth" / "limb.ply").is_file():
             code = cli(["synth", "--phantom", args.phantom, "--preset", args.preset,
-                        "--seed", str(seed), "--out", str(scan)])
+                        "--seed", str(seed), "--out", str(scan),
+                        *(["--duration", str(args.duration)] if args.duration else [])])
             if code != 0:
                 print(f"synth seed {seed} failed ({code})", file=sys.stderr)
                 return code
