@@ -347,7 +347,7 @@ def test_blank_background_keeps_the_keypoints_inside_the_mask(tmp_path: Path) ->
     name = "frame_000000.png"
     cv2.imwrite(str(tmp_path / "images" / name), img)
     cv2.imwrite(str(tmp_path / "masks" / name), mask)
-    cs.blank_background(tmp_path / "images", tmp_path / "masks", [name], tmp_path / "blank", 16, 2)
+    cs.sift_images(tmp_path / "images", tmp_path / "masks", [name], tmp_path / "blank", 16, 0.0, 2)
     out = np.asarray(cv2.imread(str(tmp_path / "blank" / name), cv2.IMREAD_GRAYSCALE))
     r = np.hypot(*np.meshgrid(np.arange(640) - 320, np.arange(480) - 240))
     assert np.array_equal(out[r <= 135], img[r <= 135])

@@ -5,8 +5,8 @@ over pycolmap's options objects:
 
 * :func:`prepare_images` – the PINHOLE images (and masks) COLMAP sees: links to the
   frames, or cv2-undistorted copies when ``camera.yaml`` has distortion;
-* :func:`blank_background` – copies of those images with the background (beyond a
-  margin around the mask) set to grey, for SIFT: no keypoints there to describe and drop;
+* :func:`sift_images` – the copies SIFT reads: background (beyond a margin around the
+  mask) set to grey, optionally CLAHE for dark skin;
 * :func:`extract_features` – SIFT with the foreground masks, one shared camera whose
   intrinsics stay fixed;
 * :func:`match_features` – exhaustive, pose-based pairs (from the marker-map
@@ -155,27 +155,37 @@ def prepare_images(
 # --------------------------------------------------------------------------- features
 
 
-def blank_background(images_dir: Path, masks_dir: Path, names: Sequence[str], dst: Path,
-                     margin_px: int, threads: int) -> None:
-    """Write ``dst/<name>``: the image with every pixel farther than ``margin_px`` from its
-    mask set to mid grey (lossless PNG).
+def sift_images(images_dir: Path, masks_dir: Path, names: Sequence[str], dst: Path,
+                blank_margin_px: int, clahe_clip: float, threads: int) -> None:
+    """Write ``dst/<name>``: the image SIFT reads (lossless PNG).
 
-    COLMAP's CPU SIFT describes every keypoint it detects and drops the masked ones only
-    afterwards; on a textured room most of them lie in the background. On grey there are
-    none, and the margin keeps the real surroundings in the descriptors of keypoints near
-    the mask's edge (1080p video frames: extraction about 2x faster, the same keypoints
-    inside the mask)."""
+    ``clahe_clip > 0``: grey levels through OpenCV's CLAHE with that clip limit (8x8
+    tiles), which lifts the texture of dark or low-contrast skin above SIFT's detection
+    threshold. ``blank_margin_px >= 0``: every pixel farther than that from the mask set to
+    mid grey. COLMAP's CPU SIFT describes every keypoint it detects and drops the masked
+    ones only afterwards; on a textured room most of them lie in the background, and they
+    also took the ``max_num_features`` budget. On grey there are none, and the margin keeps
+    the real surroundings in the descriptors of keypoints near the mask's edge."""
     dst.mkdir(parents=True, exist_ok=True)
-    kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * margin_px + 1, 2 * margin_px + 1))
+    kernel = None
+    if blank_margin_px >= 0:
+        kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE,
+                                           (2 * blank_margin_px + 1, 2 * blank_margin_px + 1))
 
     def one(name: str) -> None:
         img = cv2.imread(str(images_dir / name), cv2.IMREAD_UNCHANGED)
-        msk = cv2.imread(str(masks_dir / name), cv2.IMREAD_GRAYSCALE)
-        if img is None or msk is None:
-            raise OSError(f"cannot read {images_dir / name if img is None else masks_dir / name}")
-        keep = cv2.dilate((msk > 127).astype(np.uint8), kernel) > 0
-        grey = 128 if img.dtype == np.uint8 else 32768  # 8- or 16-bit frames
-        img[~keep] = grey
+        if img is None:
+            raise OSError(f"cannot read {images_dir / name}")
+        if clahe_clip > 0:
+            if img.ndim == 3:
+                img = cv2.cvtColor(img, cv2.COLOR_BGRA2GRAY if img.shape[2] == 4 else cv2.COLOR_BGR2GRAY)
+            img = cv2.createCLAHE(clipLimit=clahe_clip, tileGridSize=(8, 8)).apply(img)
+        if kernel is not None:
+            msk = cv2.imread(str(masks_dir / name), cv2.IMREAD_GRAYSCALE)
+            if msk is None:
+                raise OSError(f"cannot read {masks_dir / name}")
+            keep = cv2.dilate((msk > 127).astype(np.uint8), kernel) > 0
+            img[~keep] = 128 if img.dtype == np.uint8 else 32768  # 8- or 16-bit frames
         if not cv2.imwrite(str(dst / name), img, [cv2.IMWRITE_PNG_COMPRESSION, 1]):
             raise OSError(f"cannot write {dst / name}")
 

@@ -177,6 +177,10 @@ class SfmConfig:
     (COLMAP's CPU SIFT describes all the keypoints it finds and drops masked ones only
     afterwards: on a textured room that is most of the extraction time); -1 extracts from
     the images as they are. Matching, mapping and the dense stage use the real images."""
+    sift_clahe: float = 0.0
+    """Clip limit of a CLAHE (8x8 tiles) on the grey levels SIFT reads; 0 = off. Dark or
+    low-contrast skin gives SIFT almost no keypoints (ci tt-cylindrical: 14 per frame on the
+    limb; CLAHE 2: 375), and without them no sparse points bound the limb."""
     matcher: Literal["exhaustive", "poses", "sequential"] = "poses"
     """exhaustive (all pairs), poses (pairs from marker-map view overlap) or sequential."""
     pose_neighbours: int = 20

@@ -122,10 +122,10 @@ def reconstruct_sparse(scan: ScanFolder, config: PipelineConfig, scan_input: Sca
         with tempfile.TemporaryDirectory(dir=out, prefix=".sift_input") as tmp:
             masks_colmap, images = Path(tmp) / "masks", scan.sfm_images_dir
             export_masks_colmap(scan.sfm_masks_dir, masks_colmap)
-            if cfg.blank_background_px >= 0:
+            if cfg.blank_background_px >= 0 or cfg.sift_clahe > 0:
                 images = Path(tmp) / "images"
-                cs.blank_background(scan.sfm_images_dir, scan.sfm_masks_dir, names, images,
-                                    cfg.blank_background_px, threads)
+                cs.sift_images(scan.sfm_images_dir, scan.sfm_masks_dir, names, images,
+                               cfg.blank_background_px, cfg.sift_clahe, threads)
             cs.extract_features(database, images, names, masks_colmap, pinhole,
                                 cfg.max_image_size, cfg.max_num_features, threads,
                                 cfg.sift_peak_threshold, cfg.sift_first_octave)
