@@ -368,3 +368,31 @@ def test_blank_background_keeps_the_keypoints_inside_the_mask(tmp_path: Path) ->
     assert abs(len(blank) - len(full)) <= 0.02 * len(full)
     d = np.linalg.norm(full[:, None] - blank[None], axis=-1).min(axis=1)
     assert np.mean(d < 0.05) > 0.95
+
+
+def test_sift_clahe_finds_keypoints_on_dark_low_contrast_skin(tmp_path: Path) -> None:
+    """A dark, low-contrast texture (grey levels 18-30, like the dark-skin phantom) gives
+    SIFT few keypoints; through CLAHE (sfm.sift_clahe) it gives many more."""
+    rng = np.random.default_rng(5)
+    texture = cv2.resize(rng.random((60, 80)), (640, 480), interpolation=cv2.INTER_CUBIC)
+    img = np.clip(18 + 12 * texture, 0, 255).astype(np.uint8)
+    img = cv2.cvtColor(img, cv2.COLOR_GRAY2BGR)
+    mask = np.full((480, 640), 255, np.uint8)
+    for d in ("images", "masks", "colmap_masks"):
+        (tmp_path / d).mkdir()
+    name = "frame_000000.png"
+    cv2.imwrite(str(tmp_path / "images" / name), img)
+    cv2.imwrite(str(tmp_path / "masks" / name), mask)
+    cv2.imwrite(str(tmp_path / "colmap_masks" / f"{name}.png"), mask)
+    cs.sift_images(tmp_path / "images", tmp_path / "masks", [name], tmp_path / "clahe", -1, 2.0, 1)
+    assert cv2.imread(str(tmp_path / "clahe" / name), cv2.IMREAD_UNCHANGED).ndim == 2
+    cam = CameraIntrinsics("PINHOLE", 640, 480, 500.0, 500.0, 319.5, 239.5)
+
+    def count(folder: str) -> int:
+        db = tmp_path / f"{folder}.db"
+        cs.extract_features(db, tmp_path / folder, [name], tmp_path / "colmap_masks", cam, 640, 8192, 1)
+        with pycolmap.Database.open(db) as database:
+            return len(database.read_keypoints(1))
+
+    plain, clahe = count("images"), count("clahe")
+    assert clahe > 3 * max(plain, 10)
