@@ -11,9 +11,6 @@ sfm:
   max_image_size: 960
   max_num_features: 4096
   matcher: exhaustive      # ~40 frames: exhaustive registers every frame here, poses does not
-  sift_clahe: 2.0          # 960x540: skin texture near SIFT's threshold; the incremental mapper
-                           # then succeeds (it fell back to the marker poses) and 10-90x the limb
-                           # points (tt-cylindrical 8 -> 702 at 0.26 mm)
 dense:
   max_image_size: 960
   num_views: 40            # every kept frame gets depth maps

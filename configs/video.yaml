@@ -7,6 +7,8 @@ sfm:
   matcher: poses
   mapper: marker-poses     # triangulate from the marker-map poses, no incremental mapping
                            # (tt-conical video: mapping 53 -> 5.5 s, centres 0.043 -> 0.045 mm)
+  blank_background_px: 16  # SIFT reads the frames with the background grey: extraction ~2x faster,
+                           # the same keypoints inside the mask (1080p frames, 8192 features)
   sift_first_octave: 0     # no 2x upsampling: extraction 3x faster on 1080p frames, same
                            # camera accuracy (bench: 86-frame 1080p clip, 111 s -> 37 s)
 dense:

@@ -172,11 +172,14 @@ class SfmConfig:
     """First octave of the SIFT scale space: -1 (COLMAP's default) doubles the image first,
     which finds the finest features and takes most of the extraction time; 0 starts at the
     image's own resolution (large frames have features enough)."""
-    blank_background_px: int = 16
+    blank_background_px: int = -1
     """SIFT sees the images with every pixel farther than this from the mask set to grey
     (COLMAP's CPU SIFT describes all the keypoints it finds and drops masked ones only
-    afterwards: on a textured room that is most of the extraction time); -1 extracts from
-    the images as they are. Matching, mapping and the dense stage use the real images."""
+    afterwards: on a textured room that is most of the extraction time); -1 (the default;
+    the ``video`` preset: 16) extracts from the images as they are. Matching, mapping and
+    the dense stage use the real images. Where ``max_num_features`` was the limit, the
+    freed budget adds keypoints inside the mask (ci frames: +9-17 %), which changes the
+    models (see the README, Stage D)."""
     sift_clahe: float = 0.0
     """Clip limit of a CLAHE (8x8 tiles) on the grey levels SIFT reads; 0 = off. Dark or
     low-contrast skin gives SIFT almost no keypoints (ci tt-cylindrical: 14 per frame on the
