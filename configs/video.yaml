@@ -14,4 +14,7 @@ sfm:
 dense:
   max_image_size: 960
   num_views: 40
+  carve_votes: 3           # 60 carve views: segmentation 5-14 px too tight at a grazing edge in
+                           # 3 of them carved a 2.6 mm dent into tf-ischial (votes 2: Hausdorff
+                           # 2.57 mm; 3: 0.31 mm; tt-conical RMSE 0.090 -> 0.103 mm)
   voxel_mm: 1.0
