@@ -621,6 +621,20 @@ def _check_closed(mesh: trimesh.Trimesh, what: str) -> None:
                          "re-orient the faces consistently (e.g. MeshLab 're-orient faces')")
 
 
+def _place_cut(mesh: trimesh.Trimesh, roi: RoiSpec, axis: Axis, frame: np.ndarray | None
+               ) -> tuple[np.ndarray, trimesh.Trimesh, float, float | None]:
+    """The axial frame T, the mesh in it, its distal height and the cut plane's height
+    (nudged off the vertices; None: the whole mesh is the ROI)."""
+    T = limb_frame(mesh, axis) if frame is None else np.asarray(frame, dtype=np.float64)
+    mesh_ax = _to_frame(mesh, T)
+    zmax = distal_height(mesh_ax)
+    cut = _cut_height(mesh_ax, roi, T, axis, zmax)
+    if cut is not None:
+        scale = float(np.ptp(mesh_ax.vertices, axis=0).max())
+        cut = _plane_offset(mesh_ax.vertices[:, 2], cut, scale)
+    return T, mesh_ax, zmax, cut
+
+
 @dataclass
 class RoiCut:
     """The ROI of a mesh, in the axial frame."""
@@ -636,17 +650,13 @@ class RoiCut:
 def cut_roi_axial(mesh: trimesh.Trimesh, roi: RoiSpec, axis: Axis = "base-normal",
                   frame: np.ndarray | None = None) -> RoiCut:
     """Cut the ROI and keep it in the axial frame (see :func:`cut_roi`)."""
-    T = limb_frame(mesh, axis) if frame is None else np.asarray(frame, dtype=np.float64)
-    mesh_ax = _to_frame(mesh, T)
-    zmax = distal_height(mesh_ax)
-    cut = _cut_height(mesh_ax, roi, T, axis, zmax)
+    T, mesh_ax, zmax, cut = _place_cut(mesh, roi, axis, frame)
     if cut is None:
         _check_closed(mesh_ax, "the mesh")
         roi_mesh, n_cap = mesh_ax, 0
         cut_h = float(mesh_ax.vertices[:, 2].min())
     else:
-        scale = float(np.ptp(mesh_ax.vertices, axis=0).max())
-        cut_h = _plane_offset(mesh_ax.vertices[:, 2], cut, scale)
+        cut_h = cut
         roi_mesh, n_cap = _clip_above(mesh_ax, cut_h)
         _check_closed(roi_mesh, f"the ROI above height {cut_h:.1f} mm")
     if roi_mesh.volume < 0:
@@ -660,14 +670,11 @@ def roi_vertex_mask(mesh: trimesh.Trimesh, roi: RoiSpec, axis: Axis = "base-norm
     :func:`cut_roi_axial` the mesh need not be closed: this only places the cut.
 
     Raises :class:`InputError` for a ROI the mesh cannot hold (see :func:`cut_roi`)."""
-    T = limb_frame(mesh, axis) if frame is None else np.asarray(frame, dtype=np.float64)
-    mesh_ax = _to_frame(mesh, T)
-    cut = _cut_height(mesh_ax, roi, T, axis, distal_height(mesh_ax))
+    _, mesh_ax, _, cut = _place_cut(mesh, roi, axis, frame)
     z = mesh_ax.vertices[:, 2]
     if cut is None:
         return np.ones(len(z), bool)
-    scale = float(np.ptp(mesh_ax.vertices, axis=0).max())
-    return np.asarray(z >= _plane_offset(z, cut, scale) - 1e-6)
+    return np.asarray(z >= cut - 1e-6)
 
 
 def cut_roi(mesh: trimesh.Trimesh, roi: RoiSpec, axis: Axis = "base-normal",
