@@ -3,6 +3,7 @@ frames:
   target_frames: 40
   min_frames: 12
   score_width: 320
+  marker_frames: 200       # every locally sharp frame sharpens the map (960x540: TF corner RMS 0.12 -> 0.06 mm)
   window_s: 0.3            # the ci camera turns ~150 deg/s: a 1 s window spans half a ring
                            # and its median threshold dropped runs of sharp frames (60-100 deg gaps)
 markers:

@@ -13,7 +13,7 @@ import pytest
 
 from limbscan.cli import main
 from limbscan.config import FramesConfig
-from limbscan.stages.frames import select_frames, sharpness
+from limbscan.stages.frames import marker_frame_indices, select_frames, sharpness
 from limbscan.testscene import (
     Scene,
     SceneRenderer,
@@ -111,6 +111,36 @@ def test_video_selection_end_to_end(video_scan: Path, tmp_path: Path,
     assert (frames_dir / "sharpness.png").stat().st_size > 1000
     reasons = {f["reason"] for f in report["frames"]}
     assert "below the local sharpness threshold" in reasons
+
+
+def test_marker_frame_indices_spread_over_the_rest() -> None:
+    sharp = np.ones(100, bool)
+    sharp[::7] = False
+    kept = list(range(0, 100, 10))
+    extra = marker_frame_indices(sharp, kept, 20)
+    assert len(extra) == 20 and extra == sorted(set(extra))
+    assert not set(extra) & set(kept) and all(sharp[i] for i in extra)
+    assert extra[0] == 1 and extra[-1] == 99 and max(np.diff(extra)) <= 7  # evenly spread
+    everything = marker_frame_indices(sharp, kept, 1000)
+    assert len(everything) == int(sharp.sum()) - len([i for i in kept if sharp[i]])
+    assert marker_frame_indices(sharp, kept, 0) == []
+
+
+def test_marker_frames_are_written_apart(video_scan: Path, tmp_path: Path) -> None:
+    cfg = tmp_path / "c.yaml"
+    cfg.write_text("frames:\n  marker_frames: 6\n")
+    work = tmp_path / "work"
+    assert _run(video_scan, work, "--config", str(cfg)) == 0
+    report = json.loads((work / "01_frames" / "report.json").read_text())
+    extra, kept = report["marker_frame_indices"], report["selected_indices"]
+    assert len(extra) == 6 and not set(extra) & set(kept) and not set(extra) & BLURRED
+    files = sorted(p.name for p in (work / "01_frames" / "marker_frames").glob("*.png"))
+    assert files == [f"frame_{i:06d}.png" for i in extra]
+    # the other stages see only the selected frames
+    images = sorted(p.name for p in (work / "01_frames" / "images").glob("*.png"))
+    assert images == [f"frame_{i:06d}.png" for i in kept]
+    grey = cv2.imread(str(work / "01_frames" / "marker_frames" / files[0]), cv2.IMREAD_UNCHANGED)
+    assert grey.shape == (SCENE.height, SCENE.width)
 
 
 def test_max_side_scales_frames_and_intrinsics(video_scan: Path, tmp_path: Path) -> None:

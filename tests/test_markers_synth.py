@@ -20,7 +20,7 @@ from scipy.spatial.transform import Rotation
 from limbscan.config import MarkersConfig, PipelineConfig, load_preset
 from limbscan.fileio import read_json, write_json
 from limbscan.inputs import ScanInput, inspect_folder
-from limbscan.runner import Stage, run_pipeline
+from limbscan.runner import STAGES, Stage, run_pipeline
 from limbscan.scanfolder import ScanFolder
 
 
@@ -89,3 +89,46 @@ def test_markers_on_synth_scan(synth_scan: Callable[..., Path], tmp_path: Path) 
     c0 = est0.mean(0)
     scale0 = np.sqrt(np.sum((ref - cr) ** 2) / np.sum((est0 - c0) ** 2))
     assert 1 - scale0 > 0.005  # uncorrected: more than 0.5 % too large (measured: 2 %)
+
+
+def _corner_rms(map_json: dict[str, Any], truth: dict[str, Any]) -> float:
+    ids = sorted(map_json["markers"], key=int)
+    est = np.concatenate([np.array(map_json["markers"][i]["corners_mm"]) for i in ids])
+    ref = np.concatenate([np.array(truth["markers"][i]) for i in ids])
+    cs, cr = est.mean(0), ref.mean(0)
+    U, _, Vt = np.linalg.svd((est - cs).T @ (ref - cr))
+    R = Vt.T @ np.diag([1, 1, np.sign(np.linalg.det(Vt.T @ U.T))]) @ U.T
+    return float(np.sqrt(np.mean(np.sum(((est - cs) @ R.T + cr - ref) ** 2, axis=1))))
+
+
+@pytest.mark.slow
+def test_marker_frames_sharpen_the_map(synth_scan: Callable[..., Path], tmp_path: Path) -> None:
+    """Stages A and C as the ci preset runs them: the further sharp frames stage A writes
+    for the marker map (frames.marker_frames) join its optimisation but not its outputs."""
+    import dataclasses
+
+    folder = synth_scan("tt-conical", "ci", 0)
+    truth = read_json(folder / "ground_truth" / "markers.json")
+    scan_input = inspect_folder(folder)
+    ci = load_preset("ci")
+    assert ci.frames.marker_frames > 0
+    rms = {}
+    for label, n in (("with", ci.frames.marker_frames), ("without", 0)):
+        config = dataclasses.replace(ci, frames=dataclasses.replace(ci.frames, marker_frames=n))
+        scan = ScanFolder(folder, tmp_path / label)
+        run_pipeline(scan, config, scan_input, to_stage="markers",
+                     stages=tuple(s for s in STAGES if s.name in ("frames", "markers")))
+        rms[label] = _corner_rms(read_json(scan.marker_map), truth)
+        report = read_json(scan.markers_report)
+        selected = {p.name for p in scan.frame_paths()}
+        assert set(read_json(scan.marker_cameras)["frames"]) <= selected
+        assert set(read_json(scan.marker_observations)["frames"]) <= selected
+        assert set(report["frames_rejected"]) <= selected
+        if n:
+            extra = scan.marker_frame_paths()
+            assert len(extra) > len(selected) and not {p.name for p in extra} & selected
+            assert report["marker_frames"]["used"] >= 0.9 * len(extra)
+        else:
+            assert report["marker_frames"] == {"found": 0, "used": 0}
+    # measured (tt-conical ci seed 0): 0.073 mm without, 0.047 mm with 93 more frames
+    assert rms["with"] <= 0.05 and rms["with"] < 0.8 * rms["without"], rms

@@ -737,11 +737,13 @@ def optimise_map(m: MarkerMap, observations: Mapping[str, FrameObservations], K:
             j = 6 * (nc + o_tag[k])
             sparsity[rows, j:j + 6] = 1
     # tight LSMR tolerances: with the defaults the inexact trust-region steps need
-    # hundreds of iterations on maps of ~30 tags and ~40 images
+    # hundreds of iterations on maps of ~30 tags and ~40 images. ftol 1e-6: the map is
+    # final within ~30 evaluations; the trust region then creeps (200 evaluations, cost
+    # -0.006 %, corners moved < 0.001 mm on a 32-tag, 130-image `ci` map)
     result = least_squares(residuals, pack(), jac="2-point", jac_sparsity=sparsity.tocsr(),
                            loss=loss, f_scale=loss_scale_px, x_scale="jac", method="trf",
                            tr_solver="lsmr", tr_options={"atol": 1e-12, "btol": 1e-12},
-                           max_nfev=max_nfev, xtol=1e-10, ftol=1e-10)
+                           max_nfev=max_nfev, xtol=1e-10, ftol=1e-6)
     log.debug("marker map optimisation: %s, cost %.4g -> %.4g, %d evaluations",
               result.message, 0.5 * np.sum(residuals(pack()) ** 2), result.cost, result.nfev)
     Rc, tc, Rt, tt = unpack(result.x)

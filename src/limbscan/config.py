@@ -52,6 +52,11 @@ class FramesConfig:
     """Stills sharper than this fraction of the median sharpness are kept."""
     allow_mixed: bool = False
     """Accept several videos, or videos mixed with stills, in one scan folder."""
+    marker_frames: int = 0
+    """Video only: also write up to this many further locally sharp frames, grey, to
+    ``01_frames/marker_frames/`` for stage C alone (0: none). The marker map's error is
+    corner noise averaged over its views, so more views of the base sharpen it; no
+    other stage reads these frames (``ci``: all of them, about 90 at 960x540)."""
 
 
 @dataclass(frozen=True)

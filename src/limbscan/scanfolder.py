@@ -2,7 +2,7 @@
 
 Layout (``<work>/``)::
 
-    01_frames/   images/frame_XXXXXX.png, camera.json, report.json, sharpness.png
+    01_frames/   images/frame_XXXXXX.png, [marker_frames/], camera.json, report.json, sharpness.png
     02_masks/    masks/frame_XXXXXX.png, report.json, contact_sheet.jpg
     03_markers/  map.json, cameras.json, observations.json, report.json, map.png
     04_sfm/      database.db, model/ + model_txt/ (COLMAP model, marker frame, mm), images/, masks/,
@@ -148,6 +148,17 @@ class ScanFolder:
 
     def frame_paths(self) -> list[Path]:
         return sorted(self.frames_dir.glob("frame_*.png"))
+
+    @property
+    def marker_frames_dir(self) -> Path:
+        """Further sharp video frames (grey) that only stage C reads (``frames.marker_frames``)."""
+        return self.stage_dir("frames") / "marker_frames"
+
+    def marker_frame_path(self, index: int) -> Path:
+        return self.marker_frames_dir / frame_name(index)
+
+    def marker_frame_paths(self) -> list[Path]:
+        return sorted(self.marker_frames_dir.glob("frame_*.png"))
 
     @property
     def frames_camera(self) -> Path:

@@ -7,7 +7,9 @@ sharpness within a moving window of ``window_s`` seconds, and at least
 ``window_min_ratio`` of the window's sharpest frame. The video is then cut into
 ``target_frames`` equal slots and the sharpest surviving frame of each slot is kept
 (picks closer than ``min_spacing`` of a slot give way to the sharper one). A
-second decode writes only the kept frames, full size (or ``max_side``).
+second decode writes only the kept frames, full size (or ``max_side``), and, with
+``marker_frames``, up to that many of the other locally sharp frames in grey for the
+marker stage (evenly spread over the rest).
 
 Stills: each photo is scored the same way; photos below ``still_blur_ratio`` of the
 median sharpness are rejected with a warning that lists them. OpenCV applies the
@@ -104,6 +106,17 @@ def select_frames(scores: np.ndarray, fps: float, cfg: FramesConfig
         if sharp[i] and i not in chosen and reasons[i] == "selected":
             reasons[i] = "a sharper frame was kept in its slot"
     return kept, thr, reasons
+
+
+def marker_frame_indices(sharp: np.ndarray, kept: Sequence[int], limit: int) -> list[int]:
+    """Up to ``limit`` locally sharp frames that were not kept, evenly spread over them."""
+    kept_set = set(kept)
+    rest = [i for i in np.flatnonzero(sharp).tolist() if i not in kept_set]
+    if limit <= 0 or not rest:
+        return []
+    if len(rest) > limit:
+        rest = [rest[k] for k in np.unique(np.linspace(0, len(rest) - 1, limit).round().astype(int))]
+    return rest
 
 
 # --------------------------------------------------------------------------- camera
@@ -221,12 +234,17 @@ def _extract_video(scan: ScanFolder, config: PipelineConfig, scan_input: ScanInp
                          "record a longer, steadier video (slower motion, more light), or lower "
                          "frames.min_frames")
     out_w, out_h = output_size(info.width, info.height, cfg.max_side)
+    extra = marker_frame_indices(s >= thr - 1e-9, kept, cfg.marker_frames)
+    extra_set = set(extra)
     written = 0
-    for index, image in progress(stream_frames(info, (out_w, out_h), select=kept,
+    for index, image in progress(stream_frames(info, (out_w, out_h), select=kept + extra,
                                                log_path=log_path, threads=threads),
-                                 "writing frames", total=len(kept)):
-        write_image(scan.frame_path(index), image)
-        written += 1
+                                 "writing frames", total=len(kept) + len(extra)):
+        if index in extra_set:
+            write_image(scan.marker_frame_path(index), cv2.cvtColor(image, cv2.COLOR_BGR2GRAY))
+        else:
+            write_image(scan.frame_path(index), image)
+            written += 1
     out_cam = camera.scaled(out_w, out_h) if (out_w, out_h) != (camera.width, camera.height) \
         else camera
     write_json(scan.frames_camera, out_cam.to_yaml_dict())
@@ -237,7 +255,7 @@ def _extract_video(scan: ScanFolder, config: PipelineConfig, scan_input: ScanInp
         "upright_size": [info.width, info.height], "frame_size": [out_w, out_h],
         "score_size": list(score_size), "decoded": len(s), "locally_sharp": n_sharp,
         "selected": len(kept), "window_frames": max(3, round(cfg.window_s * fps)),
-        "selected_indices": kept,
+        "selected_indices": kept, "marker_frame_indices": extra,
         "frames": [{"index": i, "time_s": round(float(times[i]), 4),
                     "sharpness": round(float(s[i]), 3), "threshold": round(float(thr[i]), 3),
                     "selected": i in kept_set, "reason": reasons[i]} for i in range(len(s))],
@@ -245,10 +263,10 @@ def _extract_video(scan: ScanFolder, config: PipelineConfig, scan_input: ScanInp
     write_json(scan.frames_report, report)
     plot_sharpness(scan.frames_plot, times, s, thr, kept,
                    f"{video.name}: {len(kept)} of {len(s)} frames selected", "time (s)")
-    log.info("frames: kept %d of %d frames of %s (%dx%d)", len(kept), len(s), video.name,
-             out_w, out_h)
+    log.info("frames: kept %d of %d frames of %s (%dx%d)%s", len(kept), len(s), video.name,
+             out_w, out_h, f", {len(extra)} more for the marker map" if extra else "")
     return {"frames": written, "decoded": len(s), "size": f"{out_w}x{out_h}",
-            "rotation_deg": info.rotation}
+            "rotation_deg": info.rotation, "marker_frames": len(extra)}
 
 
 def _read_still(path: Path) -> np.ndarray:

@@ -3,7 +3,9 @@
 Reads the frames of stage A and their intrinsics, detects the markers of the base,
 builds and jointly optimises the tag map and camera poses (:mod:`limbscan.aruco`)
 and writes, in the marker frame (mm): ``map.json``, ``cameras.json``,
-``report.json`` and a top view ``map.png``.
+``report.json`` and a top view ``map.png``. Stage A's extra marker frames
+(``frames.marker_frames``) join the optimisation; ``cameras.json`` and
+``observations.json`` hold the selected frames only, the ones the later stages read.
 """
 
 from __future__ import annotations
@@ -87,6 +89,7 @@ def map_markers(scan: ScanFolder, config: PipelineConfig, scan_input: ScanInput)
     cfg = config.markers
     spec = scan_input.info.markers
     frames = scan.frame_paths()
+    extra_frames = scan.marker_frame_paths()
     if not frames:
         raise StageError(STAGE, f"no frames in {scan.frames_dir}",
                          "run the frames stage first (--from frames)")
@@ -100,7 +103,7 @@ def map_markers(scan: ScanFolder, config: PipelineConfig, scan_input: ScanInput)
     sigmas: dict[str, dict[int, float]] = {}
     detection_rejects: dict[str, list[dict[str, Any]]] = {}
     dilations: dict[str, float] = {}
-    for path in progress(frames, "detecting markers"):
+    for path in progress(frames + extra_frames, "detecting markers"):
         img = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
         if img is None:
             raise StageError(STAGE, f"cannot read frame {path}", "rerun the frames stage (--from frames)")
@@ -118,6 +121,9 @@ def map_markers(scan: ScanFolder, config: PipelineConfig, scan_input: ScanInput)
         if result.rejected:
             detection_rejects[path.name] = result.rejected
     dilation_report = _fill_dilation(observations, dilations) if cfg.correct_dilation else None
+    selected = {p.name for p in frames}
+    extra_names = {p.name for p in extra_frames} - selected
+    extra_obs = {n: observations.pop(n) for n in extra_names}
 
     n_seen = sum(1 for t in observations.values() if t)
     if n_seen == 0:
@@ -144,30 +150,37 @@ def map_markers(scan: ScanFolder, config: PipelineConfig, scan_input: ScanInput)
         f = cfg.unmeasured_dilation_sigma_factor
         ba_sigmas = {n: (t if n in dilations else {i: v * f for i, v in t.items()})
                      for n, t in sigmas.items()}
-    sol = aruco.solve_map(usable, K, spec.size_mm, cfg.loss, cfg.loss_scale_px,
+    # the extra marker frames only sharpen the map: they join the solve, not the outputs
+    solve_obs = {**usable, **{n: t for n, t in extra_obs.items() if len(t) >= cfg.min_tags_per_frame}}
+    sol = aruco.solve_map(solve_obs, K, spec.size_mm, cfg.loss, cfg.loss_scale_px,
                           cfg.max_observation_rms_px, cfg.max_frame_rms_px, cfg.min_tag_frames,
                           ba_sigmas if cfg.weight_by_precision else None)
-    m = sol.map
+    full = sol.map
+    m = aruco.MarkerMap(full.size_mm, full.tags, {n: T for n, T in full.cameras.items() if n in selected})
     if len(m.cameras) < cfg.min_frames:
         raise StageError(STAGE, f"only {len(m.cameras)} of {len(frames)} frames fit the marker map "
                                 f"(need {cfg.min_frames}); overall RMS {sol.residuals.overall_rms():.2f} px",
                          "check camera.yaml (intrinsics of this camera) and markers.size_mm; "
                          "reject reasons are in the log")
 
-    free_sides = aruco.free_side_lengths(m, usable, K)
+    free_sides = aruco.free_side_lengths(full, solve_obs, K)
     write_json(scan.marker_map, map_json(m))
     write_json(scan.marker_cameras, cameras_json(m, sol, usable, sigmas))
     write_json(scan.marker_observations, observations_json(m, sol, usable, sigmas))
     report = build_report(m, sol, frames, observations, detection_rejects, free_sides, spec.dictionary,
                           str(camera_path))
+    report["marker_frames"] = {"found": len(extra_names),
+                               "used": sum(1 for n in full.cameras if n in extra_names)}
     report["outline_dilation"] = dilation_report
     report["outline_dilation_per_frame_px"] = {n: round(v, 4) for n, v in sorted(dilations.items())}
     write_json(scan.markers_report, report)
     write_bytes(scan.markers_plot, plot_map(m))
-    log.info("marker map: %d tags, %d/%d frames, RMS %.3f px, planarity %.3f mm",
-             len(m.tags), len(m.cameras), len(frames), report["overall_rms_px"],
+    log.info("marker map: %d tags, %d/%d frames (and %d/%d marker frames), RMS %.3f px, "
+             "planarity %.3f mm", len(m.tags), len(m.cameras), len(frames),
+             report["marker_frames"]["used"], len(extra_names), report["overall_rms_px"],
              report["planarity_rms_mm"])
     return {"tags": len(m.tags), "frames_used": len(m.cameras), "frames": len(frames),
+            "marker_frames_used": report["marker_frames"]["used"],
             "rms_px": round(report["overall_rms_px"], 4),
             "side_spread_percent": report["scale_consistency"]["relative_spread_percent"]}
 
@@ -226,7 +239,8 @@ def build_report(m: aruco.MarkerMap, sol: aruco.MapSolution, frames: list[Path],
             rejected[p.name] = (f"all {len(rej)} detections rejected: "
                                 f"{'; '.join(sorted({r['reason'] for r in rej}))}" if rej
                                 else "no markers detected")
-    rejected.update({n: r for n, r in sol.rejected_frames.items() if n not in m.cameras})
+    rejected.update({n: r for n, r in sol.rejected_frames.items()
+                     if n not in m.cameras and n in observations})
     for n in observations:
         if observations[n] and n not in m.cameras and n not in rejected:
             rejected[n] = "too few tags"
