@@ -12,6 +12,9 @@ sfm:
   max_image_size: 960
   max_num_features: 4096
   matcher: exhaustive      # ~40 frames: exhaustive registers every frame here, poses does not
+  blank_background_px: 16  # SIFT reads grey background and CLAHE-lifted skin: the incremental
+  sift_clahe: 2.0          # mapper succeeds first time (SfM 43 s, not 180-250 s), tt-cylindrical's
+                           # dark skin gets limb points (2 -> 713)
 dense:
   max_image_size: 960
   num_views: 40            # every kept frame gets depth maps
