@@ -13,6 +13,9 @@ the real `markers` stage on them and compare with ``ground_truth/markers.json`` 
   marker frame;
 * reprojection RMS (px), planarity, run time.
 
+With ``--every 0`` stage A also writes the preset's extra marker frames
+(``frames.marker_frames``); the table counts the ones stage C used.
+
 Writes ``bench_markers.json`` and ``bench_markers.md`` to ``--out``.
 
     python scripts/bench_markers.py --phantoms tt-conical tt-cylindrical tf-aqua tf-ischial
@@ -138,7 +141,8 @@ def bench_one(folder: Path, every: int, correct_dilation: bool = True, tone: str
         centre.append(float(np.linalg.norm(-Re.T @ te + Rg.T @ tg)))
         rot.append(float(np.rad2deg(Rotation.from_matrix(Re @ Rg.T).magnitude())))
     return {
-        "frames": n_frames, "frames_used": len(cams), "tags_mapped": len(ids),
+        "frames": n_frames, "frames_used": len(cams),
+        "marker_frames_used": report.get("marker_frames", {}).get("used", 0), "tags_mapped": len(ids),
         "tags_truth": len(truth_m["markers"]),
         "corner_rms_rigid_mm": rigid_rms, "corner_rms_direct_mm": direct_rms,
         "tag_error_rigid_mm": {i: round(float(e), 4) for i, e in zip(ids, per_tag, strict=True)},
@@ -195,7 +199,7 @@ def main() -> int:
                                                  "dilation_edge": args.dilation_edge or "preset",
                                                  "linear_blur_px": args.linear_blur,
                                                  "every": args.every, "targets": targets, "results": results})
-    keys = ["frames_used", "tags_mapped", "corner_rms_rigid_mm", "corner_rms_direct_mm",
+    keys = ["frames_used", "marker_frames_used", "tags_mapped", "corner_rms_rigid_mm", "corner_rms_direct_mm",
             "scale_error_percent", "centre_distance_error_percent", "camera_centre_median_mm",
             "rotation_median_deg", "frame_rms_max_px", "stage_seconds"]
     lines = ["| phantom | " + " | ".join(keys) + " |", "|" + "---|" * (len(keys) + 1)]
