@@ -35,7 +35,8 @@ def _fake_run(tmp_path: Path) -> ScanFolder:
                                    "total_seconds": 8.0, "peak_mb": 300})
     markers = scan.final_stage_dir("markers")
     markers.mkdir(parents=True)
-    write_json(markers / "report.json", {"rms_px": 1.7, "warnings": [
+    write_json(markers / "report.json", {"rms_px": 1.7, "frames_used": 38,
+                                         "marker_frames": {"found": 93, "used": 91}, "warnings": [
         {"message": "tag <7> seen in 2 frames", "advice": "film the base all around"}]})
     return scan
 
@@ -49,6 +50,7 @@ def test_report_has_every_section_and_escapes(tmp_path: Path) -> None:
     assert "tag &lt;7&gt;" in page
     assert "1178.1 mL" in page
     assert "above 1 px" in page                    # derived warning from the marker RMS
+    assert "38 frames used (and 91 further video frames for the map alone)" in page
     assert page.count("data:image/png;base64,") >= 3   # mesh renders, perimeters, timings
 
 
