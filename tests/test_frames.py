@@ -62,6 +62,15 @@ def _run(folder: Path, work: Path, *extra: str) -> int:
     return main(["run", str(folder), "--work", str(work), "--to", "frames", *extra])
 
 
+def _run_config(folder: Path, tmp_path: Path, config_yaml: str) -> Path:
+    """Stage A on ``folder`` with a config file holding ``config_yaml``; the work folder."""
+    cfg = tmp_path / "c.yaml"
+    cfg.write_text(config_yaml)
+    work = tmp_path / "work"
+    assert _run(folder, work, "--config", str(cfg)) == 0
+    return work
+
+
 def _psnr(a: np.ndarray, b: np.ndarray) -> float:
     return float(cv2.PSNR(a, b))
 
@@ -127,10 +136,7 @@ def test_marker_frame_indices_spread_over_the_rest() -> None:
 
 
 def test_marker_frames_are_written_apart(video_scan: Path, tmp_path: Path) -> None:
-    cfg = tmp_path / "c.yaml"
-    cfg.write_text("frames:\n  marker_frames: 6\n")
-    work = tmp_path / "work"
-    assert _run(video_scan, work, "--config", str(cfg)) == 0
+    work = _run_config(video_scan, tmp_path, "frames:\n  marker_frames: 6\n")
     report = json.loads((work / "01_frames" / "report.json").read_text())
     extra, kept = report["marker_frame_indices"], report["selected_indices"]
     assert len(extra) == 6 and not set(extra) & set(kept) and not set(extra) & BLURRED
@@ -144,10 +150,7 @@ def test_marker_frames_are_written_apart(video_scan: Path, tmp_path: Path) -> No
 
 
 def test_max_side_scales_frames_and_intrinsics(video_scan: Path, tmp_path: Path) -> None:
-    cfg = tmp_path / "c.yaml"
-    cfg.write_text("frames:\n  max_side: 160\n")
-    work = tmp_path / "work"
-    assert _run(video_scan, work, "--config", str(cfg)) == 0
+    work = _run_config(video_scan, tmp_path, "frames:\n  max_side: 160\n")
     cam = json.loads((work / "01_frames" / "camera.json").read_text())
     assert (cam["width"], cam["height"]) == (160, 120)
     assert cam["fx"] == pytest.approx(SCENE.focal / 2)

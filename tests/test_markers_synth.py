@@ -53,15 +53,10 @@ def test_markers_on_synth_scan(synth_scan: Callable[..., Path], tmp_path: Path) 
     assert mp["size_mm"] == truth_m["size_mm"]
     ids = sorted(mp["markers"], key=int)
     assert ids == sorted(truth_m["markers"], key=int)
-    est = np.concatenate([np.array(mp["markers"][i]["corners_mm"]) for i in ids])
-    ref = np.concatenate([np.array(truth_m["markers"][i]) for i in ids])
     # rigid (no scale) alignment, and the similarity scale
-    cs, cr = est.mean(0), ref.mean(0)
-    U, _, Vt = np.linalg.svd((est - cs).T @ (ref - cr))
-    R = Vt.T @ np.diag([1, 1, np.sign(np.linalg.det(Vt.T @ U.T))]) @ U.T
-    aligned = (est - cs) @ R.T + cr
-    assert np.sqrt(np.mean(np.sum((aligned - ref) ** 2, axis=1))) <= 0.05
-    scale = np.sum(((est - cs) @ R.T) * (ref - cr)) / np.sum((est - cs) ** 2)
+    assert _corner_rms(mp, truth_m) <= 0.05
+    aligned, centred_ref = _rigid_fit(mp, truth_m)
+    scale = np.sum(aligned * centred_ref) / np.sum(aligned ** 2)
     assert abs(scale - 1) <= 0.0005
     cams = read_json(scan.marker_cameras)["frames"]
     assert len(cams) >= 0.8 * len(images)
@@ -84,21 +79,25 @@ def test_markers_on_synth_scan(synth_scan: Callable[..., Path], tmp_path: Path) 
     run_pipeline(plain, PipelineConfig(markers=MarkersConfig(correct_dilation=False)), scan_input,
                  stages=(Stage("frames", frames, ("frames",)),
                          Stage("markers", "limbscan.stages.markers:map_markers", ("markers",))))
-    mp0 = read_json(plain.marker_map)
-    est0 = np.concatenate([np.array(mp0["markers"][i]["corners_mm"]) for i in ids])
-    c0 = est0.mean(0)
-    scale0 = np.sqrt(np.sum((ref - cr) ** 2) / np.sum((est0 - c0) ** 2))
+    aligned0, centred_ref0 = _rigid_fit(read_json(plain.marker_map), truth_m)
+    scale0 = np.sqrt(np.sum(centred_ref0 ** 2) / np.sum(aligned0 ** 2))
     assert 1 - scale0 > 0.005  # uncorrected: more than 0.5 % too large (measured: 2 %)
 
 
-def _corner_rms(map_json: dict[str, Any], truth: dict[str, Any]) -> float:
+def _rigid_fit(map_json: dict[str, Any], truth: dict[str, Any]) -> tuple[np.ndarray, np.ndarray]:
+    """The mapped corners rigidly (no scale) aligned to the true ones, both centred."""
     ids = sorted(map_json["markers"], key=int)
     est = np.concatenate([np.array(map_json["markers"][i]["corners_mm"]) for i in ids])
     ref = np.concatenate([np.array(truth["markers"][i]) for i in ids])
-    cs, cr = est.mean(0), ref.mean(0)
-    U, _, Vt = np.linalg.svd((est - cs).T @ (ref - cr))
+    ec, rc = est - est.mean(0), ref - ref.mean(0)
+    U, _, Vt = np.linalg.svd(ec.T @ rc)
     R = Vt.T @ np.diag([1, 1, np.sign(np.linalg.det(Vt.T @ U.T))]) @ U.T
-    return float(np.sqrt(np.mean(np.sum(((est - cs) @ R.T + cr - ref) ** 2, axis=1))))
+    return ec @ R.T, rc
+
+
+def _corner_rms(map_json: dict[str, Any], truth: dict[str, Any]) -> float:
+    aligned, ref = _rigid_fit(map_json, truth)
+    return float(np.sqrt(np.mean(np.sum((aligned - ref) ** 2, axis=1))))
 
 
 @pytest.mark.slow

@@ -221,12 +221,11 @@ def write_report(scan: ScanFolder, scan_input: ScanInput | None = None, preset: 
                  + _frames_strip(scan)
                  + (f"<p>flagged masks: {_esc(len(masks_rep.get('flagged', [])))}</p>"
                     if masks_rep else "") + "</section>")
+    n_extra = markers_rep.get("marker_frames", {}).get("used")
+    extra_note = f" (and {_esc(n_extra)} further video frames for the map alone)" if n_extra else ""
     parts.append('<section id="markers"><h2>Marker map and camera trajectory</h2>'
                  + (f"<p>{_esc(len(markers_rep.get('tags_mapped', [])))} tags mapped, "
-                    f"{_esc(markers_rep.get('frames_used', ''))} frames used"
-                    + (f" (and {_esc(markers_rep['marker_frames']['used'])} further video frames "
-                       "for the map alone)" if markers_rep.get("marker_frames", {}).get("used") else "")
-                    + ", corner RMS "
+                    f"{_esc(markers_rep.get('frames_used', ''))} frames used{extra_note}, corner RMS "
                     f"{_esc(round(float(markers_rep.get('overall_rms_px', 0.0)), 3))} px, planarity "
                     f"RMS {_esc(round(float(markers_rep.get('planarity_rms_mm', 0.0)), 3))} mm</p>"
                     if markers_rep else "")

@@ -110,10 +110,10 @@ def select_frames(scores: np.ndarray, fps: float, cfg: FramesConfig
 
 def marker_frame_indices(sharp: np.ndarray, kept: Sequence[int], limit: int) -> list[int]:
     """Up to ``limit`` locally sharp frames that were not kept, evenly spread over them."""
+    if limit <= 0:
+        return []
     kept_set = set(kept)
     rest = [i for i in np.flatnonzero(sharp).tolist() if i not in kept_set]
-    if limit <= 0 or not rest:
-        return []
     if len(rest) > limit:
         rest = [rest[k] for k in np.unique(np.linspace(0, len(rest) - 1, limit).round().astype(int))]
     return rest
