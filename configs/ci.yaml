@@ -15,6 +15,7 @@ sfm:
   blank_background_px: 16  # SIFT reads grey background and CLAHE-lifted skin: the incremental
   sift_clahe: 2.0          # mapper succeeds first time (SfM 43 s, not 180-250 s), tt-cylindrical's
                            # dark skin gets limb points (2 -> 713)
+  refine_keypoints: true    # tracks re-measured by patch alignment: limb points 0.13-0.26 -> 0.10-0.18 mm
 dense:
   max_image_size: 960
   num_views: 40            # every kept frame gets depth maps

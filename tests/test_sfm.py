@@ -396,3 +396,27 @@ def test_sift_clahe_finds_keypoints_on_dark_low_contrast_skin(tmp_path: Path) ->
 
     plain, clahe = count("images"), count("clahe")
     assert clahe > 3 * max(plain, 10)
+
+
+@pytest.mark.slow
+def test_keypoint_refinement_brings_limb_points_to_the_surface(rendered: Path, tmp_path: Path
+                                                               ) -> None:
+    """Tracks re-measured by patch alignment triangulate closer to the true surface."""
+    medians = {}
+    for refine in (False, True):
+        scan = copy_scan(rendered, tmp_path / str(refine))
+        run_sfm(scan, config(refine_keypoints=refine))
+        rec = pycolmap.Reconstruction(scan.sfm_model_dir)
+        errors = cs.ground_truth_errors(rec, cs.load_truth_centres(rendered / "truth.json"),
+                                        rendered / "limb.ply")
+        medians[refine] = errors["limb_point_distance_median_mm"]
+        rep = report(scan)["keypoint_refinement"]
+        if refine:
+            assert rep["refined"] >= 0.5 * rep["observations"] > 0
+            assert 0.0 < rep["median_shift_px"] < 1.0
+            assert rep["retriangulated"]
+            assert rep["reprojection_px"]["after"] < rep["reprojection_px"]["before"]
+            assert errors["centre_error_median_mm"] <= 0.3
+        else:
+            assert rep == {}
+    assert medians[True] < 0.85 * medians[False], medians

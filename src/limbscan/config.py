@@ -235,6 +235,13 @@ class SfmConfig:
     """... unless their triangulated features reproject at the marker-map pose within
     this median error (px): then both poses explain the features (a low, grazing view
     with a hundred points on the plate) and the frame is held at its marker pose."""
+    refine_keypoints: bool = False
+    """After alignment, re-measure every track's keypoints against its most frontal view
+    by patch alignment through the local surface plane (ECC), then re-triangulate, before
+    the ``refine`` adjustment (see :mod:`limbscan.keypoint_refinement`; ci limb points
+    0.26 -> 0.17 mm from the surface on tt-cylindrical)."""
+    keypoint_patch_half_mm: float = 2.5
+    """Half size of the aligned patches on the surface (mm)."""
     init_pair: tuple[str, ...] = ()
     """Two frame names to start the first mapping attempt from (empty: COLMAP chooses)."""
     seed: int = 0

@@ -28,6 +28,7 @@ import numpy as np
 import pycolmap
 
 from limbscan import colmap_sfm as cs
+from limbscan import keypoint_refinement as kr
 from limbscan.config import PipelineConfig, SfmConfig, to_dict
 from limbscan.errors import ConfigError, InputError, StageError
 from limbscan.fileio import write_json
@@ -147,6 +148,23 @@ def reconstruct_sparse(scan: ScanFolder, config: PipelineConfig, scan_input: Sca
         (rec, alignment, chosen), attempts = _map_and_align(
             scan, cfg, threads, database, poses, ids, len(names), timings)
 
+    keypoints: dict[str, Any] = {}
+    if cfg.refine_keypoints:
+        t = time.perf_counter()
+        rec.update_point_3d_errors()
+        before = rec.compute_mean_reprojection_error()
+        keypoints = kr.refine_keypoints(rec, scan.sfm_images_dir,
+                                        kr.RefineParams(half_mm=cfg.keypoint_patch_half_mm), threads)
+        keypoints["retriangulated"] = kr.triangulate_with_fixed_poses(
+            rec, cs.robust_ba_options(threads, 1.0))
+        rec.update_point_3d_errors()
+        keypoints["reprojection_px"] = {"before": round(float(before), 4),
+                                        "after": round(float(rec.compute_mean_reprojection_error()), 4)}
+        timings["keypoints_s"] = time.perf_counter() - t
+        log.info("sfm: refined %d of %d track observations (median shift %s px); "
+                 "reprojection %.3f -> %.3f px", keypoints["refined"], keypoints["observations"],
+                 keypoints["median_shift_px"], keypoints["reprojection_px"]["before"],
+                 keypoints["reprojection_px"]["after"])
     anchor: dict[str, Any] = {"frames_fixed": 0}
     joint: dict[str, Any] = {}
     if cfg.refine == "markers":
@@ -202,6 +220,7 @@ def reconstruct_sparse(scan: ScanFolder, config: PipelineConfig, scan_input: Sca
         "alignment": alignment.summary(),
         "anchor": anchor,
         "marker_adjustment": joint,
+        "keypoint_refinement": keypoints,
         "camera": {"model": "PINHOLE", "width": pinhole.width, "height": pinhole.height,
                    "opencv": {"fx": pinhole.fx, "fy": pinhole.fy, "cx": pinhole.cx,
                               "cy": pinhole.cy},
