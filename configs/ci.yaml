@@ -8,6 +8,7 @@ frames:
                            # and its median threshold dropped runs of sharp frames (60-100 deg gaps)
 markers:
   dilation_edge: centroid  # 20-28 px markers: see README, Stage C (level: +0.12-0.17 % scale here)
+  dilation_per_tag: true   # each tag's own blur: corner RMS 0.040-0.065 -> 0.037-0.055 mm
 sfm:
   max_image_size: 960
   max_num_features: 4096
@@ -15,7 +16,7 @@ sfm:
   blank_background_px: 16  # SIFT reads grey background and CLAHE-lifted skin: the incremental
   sift_clahe: 2.0          # mapper succeeds first time (SfM 43 s, not 180-250 s), tt-cylindrical's
                            # dark skin gets limb points (2 -> 713)
-  refine_keypoints: true    # tracks re-measured by patch alignment: limb points 0.13-0.26 -> 0.10-0.18 mm
+  refine_keypoints: true   # tracks re-measured by patch alignment: limb points 0.16-0.26 -> 0.10-0.17 mm
 dense:
   max_image_size: 960
   num_views: 40            # every kept frame gets depth maps

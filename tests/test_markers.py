@@ -388,3 +388,23 @@ def test_border_dilation_measures_the_tone_curve_shift(method: str) -> None:
     if method == "level":  # both polarities located alike: the shift is measured, not guessed
         assert dilation == pytest.approx(shrink, abs=0.02)
         assert worst < 0.05
+
+
+def test_dilation_per_tag_follows_each_markers_own_blur() -> None:
+    """Two markers in one image, one sharp and one blurred (a defocused or smaller one):
+    the image's median dilation leaves both off by half the difference; each tag's own
+    puts both where they are."""
+    sharp, sharp_outer = _blurred_marker(3, 9.0, 0.5, 7.0)
+    soft, soft_outer = _blurred_marker(23, 9.0, 1.2, -13.0)
+    img = np.hstack([sharp, soft])
+    truth = {3: sharp_outer, 23: soft_outer + np.array([sharp.shape[1], 0.0])}
+    worst = {}
+    for per_tag in (False, True):
+        det = aruco.MarkerDetector("DICT_4X4_50", correct_dilation=True, dilation_per_tag=per_tag)
+        result = det.detect(img)
+        assert set(result.tags) == {3, 23} and result.dilation_px is not None
+        worst[per_tag] = max(float(np.max(np.linalg.norm(result.tags[i] - truth[i], axis=1)))
+                             for i in truth)
+    print(f"corner error: image median {worst[False]:.3f} px, per tag {worst[True]:.3f} px")
+    assert worst[False] > 0.2  # the two blurs differ by ~0.55 px of dilation
+    assert worst[True] < 0.1

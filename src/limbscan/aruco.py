@@ -90,7 +90,7 @@ class MarkerDetector:
     def __init__(self, dictionary: str, expected_ids: Iterable[int] | None = None,
                  min_side_px: float = 8.0, min_side_ratio: float = 0.2, min_cell_px: float = 2.0,
                  correct_dilation: bool = False, tone: str = "linear",
-                 inner_edge: str = "level") -> None:
+                 inner_edge: str = "level", dilation_per_tag: bool = False) -> None:
         self.dictionary_name = dictionary
         self.dictionary = get_dictionary(dictionary)
         n = dictionary_size(self.dictionary)
@@ -104,6 +104,7 @@ class MarkerDetector:
         self.min_side_ratio = min_side_ratio
         self.min_cell_px = min_cell_px
         self.correct_dilation = correct_dilation
+        self.dilation_per_tag = dilation_per_tag
         if inner_edge not in ("level", "centroid"):
             raise ConfigError(f"unknown inner-edge method {inner_edge!r}", "use 'level' or 'centroid'")
         self.inner_edge = inner_edge
@@ -133,7 +134,7 @@ class MarkerDetector:
         if ids is None:
             return out
         found: dict[int, list[np.ndarray]] = {}
-        deltas: list[float] = []
+        deltas: dict[int, float] = {}
         edges = 255.0 * srgb.to_linear(gray) if self.tone == "srgb" else gray
         for c, i in zip(corners, ids.ravel(), strict=True):
             found.setdefault(int(i), []).append(np.asarray(c, np.float64).reshape(4, 2))
@@ -160,11 +161,17 @@ class MarkerDetector:
             out.sigma[tag_id] = sigma
             out.tags[tag_id] = q
             if delta is not None:
-                deltas.append(delta)
+                deltas[tag_id] = delta
         if len(deltas) >= 2 and out.tags:
             # one shift per image: the tone curve and blur are the image's, the toner the print's
-            out.dilation_px = float(np.median(deltas))
-            out.tags = remove_dilation(out.tags, out.dilation_px)
+            out.dilation_px = float(np.median(list(deltas.values())))
+            if self.dilation_per_tag:
+                # ... or each measured tag its own (blur and defocus vary across the image);
+                # the others get the image's median
+                out.tags = {i: remove_dilation({i: q}, deltas.get(i, out.dilation_px))[i]
+                            for i, q in out.tags.items()}
+            else:
+                out.tags = remove_dilation(out.tags, out.dilation_px)
         return out
 
 

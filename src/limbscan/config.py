@@ -150,6 +150,10 @@ class MarkersConfig:
     outer edges are (where the profile crosses the mean of its ends; both polarities
     measured alike); 'centroid' by the centroid of the gradient (the ``ci`` preset: on
     its 20-28 px synthetic markers it cancels the renderer's mipmap blur better)."""
+    dilation_per_tag: bool = False
+    """With ``correct_dilation``, remove each tag's own measured dilation (blur and defocus
+    vary across an image) instead of the image's median; tags whose inner edges cannot be
+    measured (borders under 4 px) get the median. The ``ci`` preset: see the README, Stage C."""
     unmeasured_dilation_sigma_factor: float = 10.0
     """With ``correct_dilation``, frames whose own dilation cannot be measured (markers
     too small for the inner border edges) get the scan's median and their corner
@@ -237,10 +241,11 @@ class SfmConfig:
     with a hundred points on the plate) and the frame is held at its marker pose."""
     refine_keypoints: bool = False
     """After alignment, re-measure every track's keypoints against its most frontal view
-    by patch alignment through the local surface plane (ECC), then re-triangulate, before
-    the ``refine`` adjustment (see :mod:`limbscan.keypoint_refinement`; ci limb points
-    0.26 -> 0.17 mm from the surface on tt-cylindrical)."""
-    keypoint_patch_half_mm: float = 2.5
+    by patch alignment (ECC) through the local surface (a quadric fitted to the
+    neighbouring points), then re-triangulate, before the ``refine`` adjustment (see
+    :mod:`limbscan.keypoint_refinement`; ci tt-cylindrical limb points 0.26 -> 0.17 mm
+    from the surface)."""
+    keypoint_patch_half_mm: float = 3.5
     """Half size of the aligned patches on the surface (mm)."""
     init_pair: tuple[str, ...] = ()
     """Two frame names to start the first mapping attempt from (empty: COLMAP chooses)."""

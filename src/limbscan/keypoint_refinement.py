@@ -8,14 +8,19 @@ lie 0.08-0.12 mm inside the true surface (median), with ground-truth poses as mu
 with the model's, and 0.2-0.26 mm from it (median distance).
 
 Here every track is re-measured against one reference observation, the view that sees
-the point most squarely: the surface around the point is taken as the plane through it
-with the normal of its neighbouring points, each other view is resampled through the
-plane's homography into the reference view's pixel grid, and OpenCV's ECC alignment
-(``cv2.findTransformECC``, translation, zero-mean normalised so gain and offset do not
-matter) finds where the reference patch lies in it. The refined observation is the
-plane's image of that position. The reference keypoint itself is kept: all views then
-mark the surface point the reference sees. Points are re-triangulated afterwards by a
-bundle adjustment with the poses held (:func:`triangulate_with_fixed_poses`).
+the point most squarely. The surface around the point is a quadric fitted to its
+neighbouring sparse points (tangent plane through the point, curvature from the
+neighbours; a plane where they are few). The reference patch's pixels are cast onto
+that surface and projected into each other view, which is resampled there, and OpenCV's
+ECC alignment (``cv2.findTransformECC``, translation, zero-mean normalised so gain and
+offset do not matter) finds where the reference patch lies in it. The refined
+observation is the projection of the surface point under the aligned position. The
+reference keypoint itself is kept: all views then mark the surface point the reference
+sees. Points are re-triangulated afterwards by a bundle adjustment with the poses held
+(:func:`triangulate_with_fixed_poses`). A plane warp (the homography) was tried first:
+on curved skin its patches' rims land off the surface in the other views, which biased
+the alignment as SIFT was biased (sfm test scene: 0.081 mm unrefined, plane 0.151 at
+6 px patches, quadric 0.041).
 """
 
 from __future__ import annotations
@@ -33,12 +38,14 @@ import pycolmap
 
 @dataclass(frozen=True)
 class RefineParams:
-    half_mm: float = 2.5
+    half_mm: float = 3.5
     """Half size of the aligned patch on the surface (mm; in pixels of the reference view
-    at the point's depth, 3-12 px). Larger patches are less noisy but meet the surface's
-    curvature (a plane is assumed). ci tt-cylindrical (0.42 mm/px), half sizes 4 / 6 / 8 px:
-    limb points 0.205 / 0.170 / 0.178 mm from the surface (median; unrefined 0.256); the
-    sfm test scene (0.7 mm/px), 3 / 4 / 6 px: 0.062 / 0.078 / 0.151 (unrefined 0.081)."""
+    at the point's depth, 3-12 px). Larger patches are less noisy but reach farther into
+    the surface's curvature, which the fitted quadric follows only approximately. ci
+    tt-cylindrical (0.42 mm/px), 2.5 / 3.5 / 4.5 mm: limb points 0.201 / 0.170 / 0.173 mm
+    from the surface (median; unrefined 0.256); the sfm test scene (0.7 mm/px): 0.033 /
+    0.041 / 0.061 (unrefined 0.081). With a plane instead of the quadric the test scene
+    got worse at 4 px and more (0.151 at 6 px)."""
     min_half_px: int = 3
     max_half_px: int = 12
     max_shift_px: float = 3.0
@@ -48,7 +55,7 @@ class RefineParams:
     min_contrast: float = 2.0
     """Reference patches with a grey-level standard deviation under this are skipped."""
     normal_radius_mm: float = 12.0
-    """Neighbourhood of the points whose plane gives a point's normal."""
+    """Neighbourhood of the points that give a point's normal and curvature."""
 
 
 def _image_grey(path: Path) -> np.ndarray:
@@ -58,14 +65,59 @@ def _image_grey(path: Path) -> np.ndarray:
     return img.astype(np.float32)
 
 
-def point_normals(xyz: np.ndarray, radius_mm: float, max_nn: int = 20) -> np.ndarray:
-    """Unit normals (unoriented) of the points ``xyz`` (N x 3) from their neighbours'
-    plane (Open3D)."""
-    import open3d as o3d
+@dataclass(frozen=True)
+class LocalSurface:
+    """The surface around a point ``X``: height ``w = c0 a^2 + c1 a b + c2 b^2`` above
+    its tangent plane (normal ``n``, axes ``u``, ``v``)."""
 
-    cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(xyz, np.float64)))
-    cloud.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=radius_mm, max_nn=max_nn))
-    return np.asarray(cloud.normals)
+    X: np.ndarray
+    n: np.ndarray
+    u: np.ndarray
+    v: np.ndarray
+    c: np.ndarray
+
+    def intersect(self, origin: np.ndarray, dirs: np.ndarray, iterations: int = 4) -> np.ndarray:
+        """Where the rays ``origin + l * dirs`` (dirs: ... x 3) meet the surface (... x 3):
+        from the tangent plane, a few fixed-point steps along each ray (the height is
+        small against the ray's slope over the patch)."""
+        dn = dirs @ self.n
+        dn = np.where(np.abs(dn) < 1e-9, 1e-9, dn)
+        lam = ((self.X - origin) @ self.n) / dn
+        for _ in range(iterations if np.any(self.c) else 0):
+            d = origin + lam[..., None] * dirs - self.X
+            a, b, w = d @ self.u, d @ self.v, d @ self.n
+            lam = lam + (self.c[0] * a * a + self.c[1] * a * b + self.c[2] * b * b - w) / dn
+        return np.asarray(origin + lam[..., None] * dirs)
+
+
+def local_surfaces(xyz: np.ndarray, radius_mm: float, min_neighbours: int = 12,
+                   max_curvature_per_mm: float = 0.1) -> list[LocalSurface]:
+    """For every point of ``xyz`` (N x 3): the surface of its neighbours within
+    ``radius_mm``: the normal (unoriented) and tangent axes from their principal axes, and
+    the quadric height coefficients fitted to them by least squares (with linear and
+    constant terms, which are dropped: the tangent plane stays through the point); zeros,
+    a plane, with fewer than ``min_neighbours``; curvature clipped to
+    ``max_curvature_per_mm``)."""
+    from scipy.spatial import cKDTree
+
+    tree = cKDTree(xyz)
+    out = []
+    for k, near in enumerate(tree.query_ball_point(xyz, radius_mm)):
+        P = xyz[near] - xyz[k]
+        if len(near) < 3:
+            out.append(LocalSurface(xyz[k], np.array([0.0, 0.0, 1.0]), np.array([1.0, 0.0, 0.0]),
+                                    np.array([0.0, 1.0, 0.0]), np.zeros(3)))
+            continue
+        _, _, vt = np.linalg.svd(P - P.mean(axis=0), full_matrices=False)
+        n, u, v = vt[2], vt[0], vt[1]
+        c = np.zeros(3)
+        if len(near) >= min_neighbours:
+            a, b, w = P @ u, P @ v, P @ n
+            A = np.column_stack([a * a, a * b, b * b, a, b, np.ones_like(a)])
+            c = np.clip(np.linalg.lstsq(A, w, rcond=None)[0][:3], -0.5 * max_curvature_per_mm,
+                        0.5 * max_curvature_per_mm)
+        out.append(LocalSurface(xyz[k], n, u, v, c))
+    return out
 
 
 def refine_keypoints(rec: pycolmap.Reconstruction, images_dir: Path, params: RefineParams,
@@ -87,7 +139,7 @@ def refine_keypoints(rec: pycolmap.Reconstruction, images_dir: Path, params: Ref
     if not point_ids:
         return {"points": 0, "observations": 0, "refined": 0, "median_shift_px": None}
     xyz = np.array([rec.points3D[p].xyz for p in point_ids])
-    normals = point_normals(xyz, params.normal_radius_mm)
+    surfaces = local_surfaces(xyz, params.normal_radius_mm)
     margin = int(np.ceil(params.max_shift_px)) + 1
     grids: dict[int, np.ndarray] = {}
     valid: dict[int, np.ndarray] = {}  # ECC's input mask: every resampled pixel counts
@@ -97,7 +149,6 @@ def refine_keypoints(rec: pycolmap.Reconstruction, images_dir: Path, params: Ref
         grids[h] = np.stack([gx, gy, np.ones_like(gx)], axis=-1)
         valid[h] = np.full(gx.shape, 255, np.uint8)
     criteria = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 50, 1e-4)
-
     # read the model here: the workers touch only numpy arrays and OpenCV
     tracks = [[(el.image_id, el.point2D_idx) for el in rec.points3D[p].track.elements
                if el.image_id in poses] for p in point_ids]
@@ -105,42 +156,47 @@ def refine_keypoints(rec: pycolmap.Reconstruction, images_dir: Path, params: Ref
                  for track in tracks for i, j in track}
     camera_of = {i: rec.image(i).camera_id for i in poses}
 
+    def project(image_id: int, P: np.ndarray) -> np.ndarray:
+        R, t = poses[image_id]
+        x = (P @ R.T + t) @ K[camera_of[image_id]].T
+        return np.asarray(x[..., :2] / np.maximum(x[..., 2:], 1e-9))
+
     def one(k: int) -> list[tuple[int, int, np.ndarray, float]]:
         X, track = xyz[k], tracks[k]
         if len(track) < 2:
             return []
         rays = np.array([centres[i] - X for i, _ in track])
         rays /= np.linalg.norm(rays, axis=1, keepdims=True)
-        n = normals[k] if rays.mean(axis=0) @ normals[k] >= 0 else -normals[k]
+        surface = surfaces[k]
+        if rays.mean(axis=0) @ surface.n < 0:  # the normal toward the cameras
+            surface = LocalSurface(X, -surface.n, surface.u, surface.v, -surface.c)
+        n = surface.n
         r = int(np.argmax(rays @ n))
         ref_id, ref_idx = track[r]
         Rr, tr = poses[ref_id]
-        Kr_inv = np.linalg.inv(K[camera_of[ref_id]])
-        xr = keypoints[(ref_id, ref_idx)]
-        nc, Xc = Rr @ n, Rr @ X + tr
-        depth = float(nc @ Xc)  # plane n_c . Y = depth in the reference camera
-        if abs(depth) < 1e-9 or Xc[2] <= 0:
+        Kr = K[camera_of[ref_id]]
+        Xc = Rr @ X + tr
+        if Xc[2] <= 0 or rays[r] @ n < 0.1:
             return []
-        focal = float(np.sqrt(K[camera_of[ref_id]][0, 0] * K[camera_of[ref_id]][1, 1]))
+        focal = float(np.sqrt(Kr[0, 0] * Kr[1, 1]))
         h = int(np.clip(round(params.half_mm * focal / Xc[2]), params.min_half_px,
                         params.max_half_px))
-        grid = grids[h]
+        xr = keypoints[(ref_id, ref_idx)]
         template = cv2.getRectSubPix(images[ref_id], (2 * h + 1, 2 * h + 1),
                                      (float(xr[0] - 0.5), float(xr[1] - 0.5)))
         if float(template.std()) < params.min_contrast:
             return []
+        to_world = Rr.T @ np.linalg.inv(Kr)
+
+        def surface_points(pix: np.ndarray) -> np.ndarray:
+            return surface.intersect(centres[ref_id], pix @ to_world.T)
+
+        P = surface_points(grids[h] + np.array([xr[0], xr[1], 0.0]))
         out = []
         for j, (image_id, idx) in enumerate(track):
             if j == r:
                 continue
-            Rj, tj = poses[image_id]
-            R_rel = Rj @ Rr.T
-            t_rel = tj - R_rel @ tr
-            H = K[camera_of[image_id]] @ (R_rel + np.outer(t_rel, nc) / depth) @ Kr_inv
-            pts = (grid + np.array([xr[0], xr[1], 0.0])) @ H.T
-            if np.any(pts[..., 2] <= 0):
-                continue
-            m = (pts[..., :2] / pts[..., 2:] - 0.5).astype(np.float32)
+            m = (project(image_id, P) - 0.5).astype(np.float32)
             patch = cv2.remap(images[image_id], m[..., 0], m[..., 1], cv2.INTER_LINEAR,
                               borderMode=cv2.BORDER_REPLICATE)
             start = np.array([[1, 0, margin], [0, 1, margin]], np.float32)
@@ -152,8 +208,8 @@ def refine_keypoints(rec: pycolmap.Reconstruction, images_dir: Path, params: Ref
             s = np.asarray(warp, np.float64)[:, 2] - margin
             if cc < params.min_correlation or np.max(np.abs(s)) > params.max_shift_px:
                 continue
-            q = H @ np.array([xr[0] + s[0], xr[1] + s[1], 1.0])
-            out.append((image_id, idx, q[:2] / q[2], float(cc)))
+            q = project(image_id, surface_points(np.array([xr[0] + s[0], xr[1] + s[1], 1.0])))
+            out.append((image_id, idx, q, float(cc)))
         return out
 
     with ThreadPoolExecutor(max(1, threads)) as pool:
