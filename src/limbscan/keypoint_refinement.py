@@ -5,7 +5,7 @@ surface seen from two directions the blob is foreshortened differently in each v
 so the two keypoints of one track do not mark quite the same surface point; their rays
 cross inside a convex surface. On the ci synthetic scans the triangulated limb points
 lie 0.08-0.12 mm inside the true surface (median), with ground-truth poses as much as
-with the model's, and 0.2-0.26 mm from it (median distance).
+with the model's, and 0.2-0.26 mm from it (median distance); refined, 0.07-0.17 mm.
 
 Here every track is re-measured against one reference observation, the view that sees
 the point most squarely. The surface around the point is a quadric fitted to its
@@ -213,7 +213,7 @@ def refine_keypoints(rec: pycolmap.Reconstruction, images_dir: Path, params: Ref
         return out
 
     with ThreadPoolExecutor(max(1, threads)) as pool:
-        results = list(pool.map(one, range(len(point_ids)), chunksize=64))
+        results = list(pool.map(one, range(len(point_ids))))
     shifts = []
     observations = sum(len(t) - 1 for t in tracks if len(t) >= 2)
     for found in results:

@@ -151,20 +151,8 @@ def reconstruct_sparse(scan: ScanFolder, config: PipelineConfig, scan_input: Sca
     keypoints: dict[str, Any] = {}
     if cfg.refine_keypoints:
         t = time.perf_counter()
-        rec.update_point_3d_errors()
-        before = rec.compute_mean_reprojection_error()
-        keypoints = kr.refine_keypoints(rec, scan.sfm_images_dir,
-                                        kr.RefineParams(half_mm=cfg.keypoint_patch_half_mm), threads)
-        keypoints["retriangulated"] = kr.triangulate_with_fixed_poses(
-            rec, cs.robust_ba_options(threads, 1.0))
-        rec.update_point_3d_errors()
-        keypoints["reprojection_px"] = {"before": round(float(before), 4),
-                                        "after": round(float(rec.compute_mean_reprojection_error()), 4)}
+        keypoints = _refine_keypoints(scan, cfg, rec, threads)
         timings["keypoints_s"] = time.perf_counter() - t
-        log.info("sfm: refined %d of %d track observations (median shift %s px); "
-                 "reprojection %.3f -> %.3f px", keypoints["refined"], keypoints["observations"],
-                 keypoints["median_shift_px"], keypoints["reprojection_px"]["before"],
-                 keypoints["reprojection_px"]["after"])
     anchor: dict[str, Any] = {"frames_fixed": 0}
     joint: dict[str, Any] = {}
     if cfg.refine == "markers":
@@ -243,6 +231,26 @@ def reconstruct_sparse(scan: ScanFolder, config: PipelineConfig, scan_input: Sca
         "alignment_residual_max_mm": report["alignment"]["residual_max_mm"],
         "scale": alignment.scale,
     }
+
+
+def _refine_keypoints(scan: ScanFolder, cfg: SfmConfig, rec: pycolmap.Reconstruction,
+                      threads: int) -> dict[str, Any]:
+    """Every track's keypoints re-measured by patch alignment, then the points
+    re-triangulated with the poses held (:mod:`limbscan.keypoint_refinement`)."""
+    rec.update_point_3d_errors()
+    before = rec.compute_mean_reprojection_error()
+    report = kr.refine_keypoints(rec, scan.sfm_images_dir,
+                                 kr.RefineParams(half_mm=cfg.keypoint_patch_half_mm), threads)
+    report["retriangulated"] = bool(report["refined"]) and kr.triangulate_with_fixed_poses(
+        rec, cs.robust_ba_options(threads, 1.0))
+    rec.update_point_3d_errors()
+    report["reprojection_px"] = {"before": round(float(before), 4),
+                                 "after": round(float(rec.compute_mean_reprojection_error()), 4)}
+    log.info("sfm: refined %d of %d track observations (median shift %s px); "
+             "reprojection %.3f -> %.3f px", report["refined"], report["observations"],
+             report["median_shift_px"], report["reprojection_px"]["before"],
+             report["reprojection_px"]["after"])
+    return report
 
 
 def _adjust_with_markers(scan: ScanFolder, cfg: SfmConfig, rec: pycolmap.Reconstruction,
