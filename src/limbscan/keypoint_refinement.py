@@ -97,16 +97,16 @@ def local_surfaces(xyz: np.ndarray, radius_mm: float, min_neighbours: int = 12,
     the quadric height coefficients fitted to them by least squares (with linear and
     constant terms, which are dropped: the tangent plane stays through the point); zeros,
     a plane, with fewer than ``min_neighbours``; curvature clipped to
-    ``max_curvature_per_mm``)."""
+    ``max_curvature_per_mm``). With fewer than 3 neighbours the axes are NaN."""
     from scipy.spatial import cKDTree
 
     tree = cKDTree(xyz)
     out = []
     for k, near in enumerate(tree.query_ball_point(xyz, radius_mm)):
         P = xyz[near] - xyz[k]
-        if len(near) < 3:
-            out.append(LocalSurface(xyz[k], np.array([0.0, 0.0, 1.0]), np.array([1.0, 0.0, 0.0]),
-                                    np.array([0.0, 1.0, 0.0]), np.zeros(3)))
+        if len(near) < 3:  # no neighbourhood: the caller faces the plane to the cameras
+            out.append(LocalSurface(xyz[k], np.full(3, np.nan), np.full(3, np.nan),
+                                    np.full(3, np.nan), np.zeros(3)))
             continue
         _, _, vt = np.linalg.svd(P - P.mean(axis=0), full_matrices=False)
         n, u, v = vt[2], vt[0], vt[1]
@@ -168,6 +168,11 @@ def refine_keypoints(rec: pycolmap.Reconstruction, images_dir: Path, params: Ref
         rays = np.array([centres[i] - X for i, _ in track])
         rays /= np.linalg.norm(rays, axis=1, keepdims=True)
         surface = surfaces[k]
+        if not np.all(np.isfinite(surface.n)):  # isolated point: a plane facing its views
+            n = rays.mean(axis=0) / np.linalg.norm(rays.mean(axis=0))
+            u = np.cross(n, [1.0, 0.0, 0.0] if abs(n[0]) < 0.9 else [0.0, 1.0, 0.0])
+            u /= np.linalg.norm(u)
+            surface = LocalSurface(X, n, u, np.cross(n, u), np.zeros(3))
         if rays.mean(axis=0) @ surface.n < 0:  # the normal toward the cameras
             surface = LocalSurface(X, -surface.n, surface.u, surface.v, -surface.c)
         n = surface.n
