@@ -32,7 +32,7 @@ import logging
 import os
 import shutil
 import tempfile
-from collections.abc import Iterator, Sequence
+from collections.abc import Iterable, Iterator, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -518,6 +518,33 @@ def refine_model(rec: pycolmap.Reconstruction, threads: int, loss_scale_px: floa
     pycolmap.bundle_adjustment(rec, robust_ba_options(threads, loss_scale_px))
 
 
+def _ba_config(rec: pycolmap.Reconstruction, held_frames: Iterable[int] = (),
+               points: Iterable[int] | None = None) -> pycolmap.BundleAdjustmentConfig:
+    """A bundle-adjustment problem over every registered image of ``rec``: intrinsics
+    held, the poses of the frames ``held_frames`` held, the 3D points ``points`` (default:
+    all of ``rec``'s) free."""
+    cfg = pycolmap.BundleAdjustmentConfig()
+    for image_id in rec.reg_image_ids():
+        cfg.add_image(image_id)
+    for frame_id in held_frames:
+        cfg.set_constant_rig_from_world_pose(frame_id)
+    for camera_id in rec.cameras:
+        cfg.set_constant_cam_intrinsics(camera_id)
+    for point_id in (rec.points3D if points is None else points):
+        cfg.add_variable_point(point_id)
+    return cfg
+
+
+def adjust_points(rec: pycolmap.Reconstruction, threads: int, loss_scale_px: float = 1.0) -> bool:
+    """Bundle-adjust the 3D points of ``rec`` with every pose and the intrinsics held
+    (Cauchy loss): the points re-triangulated from the keypoints as they are. True when
+    Ceres' solution is usable."""
+    held = [rec.image(image_id).frame_id for image_id in rec.reg_image_ids()]
+    summary = pycolmap.create_default_bundle_adjuster(
+        robust_ba_options(threads, loss_scale_px), _ba_config(rec, held), rec).solve()
+    return bool(summary.is_solution_usable())
+
+
 def anchor_to_marker_poses(rec: pycolmap.Reconstruction, poses: dict[str, MarkerPose],
                            names: set[str], threads: int, loss_scale_px: float = 1.0
                            ) -> dict[str, Any]:
@@ -528,21 +555,16 @@ def anchor_to_marker_poses(rec: pycolmap.Reconstruction, poses: dict[str, Marker
     map's poses (tens of tags seen at once, the known tag size) are more accurate than
     the feature-only bundle adjustment's, which lets low, grazing frames drift by
     millimetres; the anchor also fixes the gauge, so no scale drift remains."""
-    cfg = pycolmap.BundleAdjustmentConfig()
-    fixed = 0
+    held = []
     for image_id in rec.reg_image_ids():
         image = rec.image(image_id)
-        cfg.add_image(image_id)
         pose = poses.get(image.name)
         if image.name in names and pose is not None:
             frame = rec.frame(image.frame_id)
             frame.rig_from_world = pycolmap.Rigid3d(pycolmap.Rotation3d(pose.R), pose.t.reshape(3, 1))
-            cfg.set_constant_rig_from_world_pose(image.frame_id)
-            fixed += 1
-    for camera_id in rec.cameras:
-        cfg.set_constant_cam_intrinsics(camera_id)
-    for point_id in rec.points3D:
-        cfg.add_variable_point(point_id)
+            held.append(image.frame_id)
+    fixed = len(held)
+    cfg = _ba_config(rec, held)
     ba = robust_ba_options(threads, loss_scale_px)
     summary = pycolmap.create_default_bundle_adjuster(ba, cfg, rec).solve()
     residuals = centre_residuals(rec, poses)
@@ -660,13 +682,7 @@ def adjust_with_markers(rec: pycolmap.Reconstruction, observations: dict[str, di
         if not corner_ids:
             return {"rounds": 0, "corner_points": 0, "history": [], "corner_rms_px": None,
                     "feature_rms_px": None}
-        cfg = pycolmap.BundleAdjustmentConfig()
-        for image_id in work.reg_image_ids():
-            cfg.add_image(image_id)
-        for camera_id in work.cameras:
-            cfg.set_constant_cam_intrinsics(camera_id)
-        for point_id in rec.points3D:
-            cfg.add_variable_point(point_id)
+        cfg = _ba_config(work, points=rec.points3D)
         for point_id in corner_ids:
             cfg.add_constant_point(point_id)
         summary = pycolmap.create_default_bundle_adjuster(

@@ -17,7 +17,7 @@ offset do not matter) finds where the reference patch lies in it. The refined
 observation is the projection of the surface point under the aligned position. The
 reference keypoint itself is kept: all views then mark the surface point the reference
 sees. Points are re-triangulated afterwards by a bundle adjustment with the poses held
-(:func:`triangulate_with_fixed_poses`). A plane warp (the homography) was tried first:
+(:func:`limbscan.colmap_sfm.adjust_points`). A plane warp (the homography) was tried first:
 on curved skin its patches' rims land off the surface in the other views, which biased
 the alignment as SIFT was biased (sfm test scene: 0.081 mm unrefined, plane 0.151 at
 6 px patches, quadric 0.041).
@@ -25,7 +25,6 @@ the alignment as SIFT was biased (sfm test scene: 0.081 mm unrefined, plane 0.15
 
 from __future__ import annotations
 
-from collections.abc import Sequence
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
@@ -161,7 +160,7 @@ def refine_keypoints(rec: pycolmap.Reconstruction, images_dir: Path, params: Ref
         x = (P @ R.T + t) @ K[camera_of[image_id]].T
         return np.asarray(x[..., :2] / np.maximum(x[..., 2:], 1e-9))
 
-    def one(k: int) -> list[tuple[int, int, np.ndarray, float]]:
+    def one(k: int) -> list[tuple[int, int, np.ndarray]]:
         X, track = xyz[k], tracks[k]
         if len(track) < 2:
             return []
@@ -214,7 +213,7 @@ def refine_keypoints(rec: pycolmap.Reconstruction, images_dir: Path, params: Ref
             if cc < params.min_correlation or np.max(np.abs(s)) > params.max_shift_px:
                 continue
             q = project(image_id, surface_points(np.array([xr[0] + s[0], xr[1] + s[1], 1.0])))
-            out.append((image_id, idx, q, float(cc)))
+            out.append((image_id, idx, q))
         return out
 
     with ThreadPoolExecutor(max(1, threads)) as pool:
@@ -222,24 +221,9 @@ def refine_keypoints(rec: pycolmap.Reconstruction, images_dir: Path, params: Ref
     shifts = []
     observations = sum(len(t) - 1 for t in tracks if len(t) >= 2)
     for found in results:
-        for image_id, idx, q, _ in found:
+        for image_id, idx, q in found:
             shifts.append(float(np.linalg.norm(q - keypoints[(image_id, idx)])))
             rec.image(image_id).points2D[idx].xy = q
     return {"points": len(point_ids), "observations": int(observations), "refined": len(shifts),
             "median_shift_px": round(float(np.median(shifts)), 4) if shifts else None}
 
-
-def triangulate_with_fixed_poses(rec: pycolmap.Reconstruction, ba: pycolmap.BundleAdjustmentOptions,
-                                 point_ids: Sequence[int] | None = None) -> bool:
-    """Bundle-adjust the 3D points of ``rec`` (all, or ``point_ids``) with every pose and
-    the intrinsics held; True when Ceres' solution is usable."""
-    cfg = pycolmap.BundleAdjustmentConfig()
-    for image_id in rec.reg_image_ids():
-        cfg.add_image(image_id)
-        cfg.set_constant_rig_from_world_pose(rec.image(image_id).frame_id)
-    for camera_id in rec.cameras:
-        cfg.set_constant_cam_intrinsics(camera_id)
-    for point_id in (rec.points3D if point_ids is None else point_ids):
-        cfg.add_variable_point(point_id)
-    summary = pycolmap.create_default_bundle_adjuster(ba, cfg, rec).solve()
-    return bool(summary.is_solution_usable())

@@ -21,7 +21,7 @@ import numpy as np
 
 from limbscan.fileio import read_json_dict, write_text
 from limbscan.inputs import ScanInput
-from limbscan.scanfolder import STAGE_FOLDERS, ScanFolder
+from limbscan.scanfolder import STAGE_FOLDERS, ScanFolder, frame_files
 
 log = logging.getLogger(__name__)
 
@@ -60,7 +60,7 @@ def _read(path: Path) -> dict[str, Any]:
 def _frames_strip(scan: ScanFolder, n: int = 6) -> str:
     import cv2
 
-    frames = sorted(scan.final_stage_dir("frames").glob("images/frame_*.png"))
+    frames = frame_files(scan.final_stage_dir("frames") / "images")
     if not frames:
         return '<p class="missing">no frames selected yet</p>'
     picks = [frames[int(i)] for i in np.linspace(0, len(frames) - 1, min(n, len(frames)))]

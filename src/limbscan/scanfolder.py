@@ -147,7 +147,7 @@ class ScanFolder:
         return self.frames_dir / frame_name(index)
 
     def frame_paths(self) -> list[Path]:
-        return sorted(self.frames_dir.glob("frame_*.png"))
+        return frame_files(self.frames_dir)
 
     @property
     def marker_frames_dir(self) -> Path:
@@ -158,7 +158,7 @@ class ScanFolder:
         return self.marker_frames_dir / frame_name(index)
 
     def marker_frame_paths(self) -> list[Path]:
-        return sorted(self.marker_frames_dir.glob("frame_*.png"))
+        return frame_files(self.marker_frames_dir)
 
     @property
     def frames_camera(self) -> Path:
@@ -307,3 +307,8 @@ class ScanFolder:
 def frame_name(index: int) -> str:
     """Standard frame file name, keyed by the source frame index."""
     return f"frame_{index:06d}.png"
+
+
+def frame_files(folder: Path) -> list[Path]:
+    """The frames (:func:`frame_name`) in ``folder``, in index order."""
+    return sorted(folder.glob("frame_*.png"))

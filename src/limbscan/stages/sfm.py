@@ -241,8 +241,7 @@ def _refine_keypoints(scan: ScanFolder, cfg: SfmConfig, rec: pycolmap.Reconstruc
     before = rec.compute_mean_reprojection_error()
     report = kr.refine_keypoints(rec, scan.sfm_images_dir,
                                  kr.RefineParams(half_mm=cfg.keypoint_patch_half_mm), threads)
-    report["retriangulated"] = bool(report["refined"]) and kr.triangulate_with_fixed_poses(
-        rec, cs.robust_ba_options(threads, 1.0))
+    report["retriangulated"] = bool(report["refined"]) and cs.adjust_points(rec, threads)
     rec.update_point_3d_errors()
     report["reprojection_px"] = {"before": round(float(before), 4),
                                  "after": round(float(rec.compute_mean_reprojection_error()), 4)}
