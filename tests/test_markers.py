@@ -390,6 +390,33 @@ def test_border_dilation_measures_the_tone_curve_shift(method: str) -> None:
         assert worst < 0.05
 
 
+@pytest.mark.parametrize(("cell_px", "sigma_px"), [(9.0, 1.2), (12.0, 2.0), (16.0, 2.0)])
+def test_blurred_markers_are_found_and_keep_their_size(cell_px: float, sigma_px: float) -> None:
+    """Defocused or shaken markers (a Gaussian blur of 1.2-2 px, cells of 9-16 px): all
+    are found, and with the outline dilation removed their size is within 0.25 % (0.03 %
+    with cells 8 blurs wide, 0.2 % at 6; the tone curve alone makes them 3.3-4.4 % small).
+    Before: the detector dropped a third of them (bits read too near the blurred cell
+    edges), the corner refinement rejected the ones whose detected outline sat half a cell
+    inside, and edge windows capped at 4 px left the 2 px blur 0.3-0.4 % small."""
+    det = aruco.MarkerDetector("DICT_4X4_50", correct_dilation=True, dilation_per_tag=True)
+    plain = aruco.MarkerDetector("DICT_4X4_50")
+    errors, raw_errors = [], []
+    for tag_id, angle in [(3, 7.0), (11, 21.0), (23, -13.0)]:
+        img, outer = _blurred_marker(tag_id, cell_px, sigma_px, angle)
+        other, _ = _blurred_marker(tag_id + 1, cell_px, sigma_px, -angle)
+        image = np.hstack([img, other])
+        found = det.detect(image)
+        assert set(found.tags) == {tag_id, tag_id + 1}, found.rejected
+        side = float(np.mean(np.linalg.norm(outer - np.roll(outer, -1, axis=0), axis=1)))
+        o = aruco._edge_offsets(outer[None])[0]
+        for corners, out in ((found.tags[tag_id], errors), (plain.detect(image).tags[tag_id], raw_errors)):
+            out.append(200.0 * float(np.sum((corners - outer) * o) / np.sum(o * o)) / side)
+    print(f"cell {cell_px} px, blur {sigma_px} px: size {np.round(errors, 3)} % "
+          f"(uncorrected {np.round(raw_errors, 2)} %)")
+    assert max(raw_errors) < -2.0
+    assert max(abs(e) for e in errors) < (0.05 if cell_px >= 8 * sigma_px else 0.25)
+
+
 def test_dilation_per_tag_follows_each_markers_own_blur() -> None:
     """Two markers in one image, one sharp and one blurred (a defocused or smaller one):
     the image's median dilation leaves both off by half the difference; each tag's own

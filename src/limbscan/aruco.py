@@ -117,6 +117,10 @@ class MarkerDetector:
         params.cornerRefinementWinSize = 4
         params.cornerRefinementMaxIterations = 60
         params.cornerRefinementMinAccuracy = 0.005
+        # read each bit from the middle 40 % of its cell (OpenCV: 74 %): blurred bits
+        # bleed into their neighbours' edges (markers of 9-16 px cells under a 2-3 px
+        # blur: 5/15 -> 13/15 found)
+        params.perspectiveRemoveIgnoredMarginPerCell = 0.3
         self.detector = cv2.aruco.ArucoDetector(self.dictionary, params)
 
     def _cells(self, tag_id: int) -> np.ndarray:
@@ -204,10 +208,12 @@ def refine_corners(gray: np.ndarray, quad: np.ndarray, cells: int, iterations: i
     OpenCV's corner refinements pull the corners of a blurred black square inward by
     a few tenths of a pixel, which biases the scale by about one per cent for small
     markers. Here every side is sampled away from its corners; along each sample's
-    normal (a window of +-0.45 border cells, at least +-``min_window_px``) the edge
-    sits where the profile crosses the mean of its black and white ends (unbiased for
-    any symmetric blur; profiles with less than ``min_contrast`` grey levels between
-    the ends stay put). On `limbscan synth` frames against the projected ground truth
+    normal (a window of +-0.45 border cells, at least +-``min_window_px``, at most 8 px)
+    the edge sits where the profile crosses the mean of its black and white ends
+    (unbiased for any symmetric blur; profiles with less than ``min_contrast`` grey
+    levels between the ends stay put, except that a first search reaches 0.9 cells
+    outward for them: blurred markers are detected up to half a cell inside their
+    outline). On `limbscan synth` frames against the projected ground truth
     this keeps the edges of 16-30 px markers within +0.007 px of the truth; the
     centroid of the gradient over the former +-0.5 px minimum window pulled markers
     under 20 px inward by 0.03 px (0.4 % of their size, the whole map's scale
@@ -239,29 +245,25 @@ def refine_corners(gray: np.ndarray, quad: np.ndarray, cells: int, iterations: i
             n = -n
         # the border cell's width across this side (foreshortened views squeeze it)
         extent = float(np.max((a - quad) @ n))
-        half = float(np.clip(0.45 * extent / cells, min_window_px, 4.0))
-        offs = np.arange(-half, half + 1e-9, 0.125 if half < 1.0 else 0.25)
+        cell_px = extent / cells
+        half = float(np.clip(0.45 * cell_px, min_window_px, 8.0))
+        step_px = 0.125 if half < 1.0 else 0.25
+        offs = np.arange(-half, half + 1e-9, step_px)
         ts = np.linspace(0.2, 0.8, max(6, int(np.linalg.norm(b - a) / 1.5)))
         pts = a + ts[:, None] * (b - a)
         shift = np.zeros(len(pts))
-        rows = np.arange(len(pts))
+        _, seen = _outer_edge_step(img, pts, n, offs, shift, min_contrast)
+        if not seen.all():
+            # no edge in the window: on blurred markers the detector's quad can sit half a
+            # border cell inside the outline; search outward over most of the white margin
+            reach = float(np.clip(0.9 * cell_px, half, 8.0))
+            step, _ = _outer_edge_step(img, pts, n, np.arange(-half, reach + 1e-9, step_px), shift,
+                                       min_contrast)
+            shift = np.where(seen, 0.0, step)
         for _ in range(iterations):
-            base = pts + shift[:, None] * n
-            samples = base[:, None, :] + offs[None, :, None] * n  # (m, k, 2)
-            prof = cv2.remap(img, samples[..., 0].astype(np.float32), samples[..., 1].astype(np.float32),
-                             cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
-            # dark inside -> light outside: the edge is where the profile crosses the
-            # mean of its two ends (the black and the white level)
-            dark, light = prof[:, :2].mean(axis=1), prof[:, -2:].mean(axis=1)
-            level = 0.5 * (dark + light)
-            j = np.clip(np.argmax(prof >= level[:, None], axis=1), 1, len(offs) - 1)
-            p0, p1 = prof[rows, j - 1], prof[rows, j]
-            rise = p1 - p0
-            frac = np.clip((level - p0) / np.where(np.abs(rise) > 1e-6, rise, 1e-6), 0.0, 1.0)
-            ok = light - dark > min_contrast
-            step = np.where(ok, offs[j - 1] + frac * (offs[j] - offs[j - 1]), 0.0)
+            step, _ = _outer_edge_step(img, pts, n, offs, shift, min_contrast)
             shift += np.clip(step, -1.0, 1.0)
-        good = np.abs(shift) < 3.0
+        good = np.abs(shift) < max(3.0, 0.75 * cell_px)
         if good.sum() < max(4, 0.6 * len(pts)):
             return None
         edge = pts[good] + shift[good, None] * n
@@ -299,6 +301,26 @@ def refine_corners(gray: np.ndarray, quad: np.ndarray, cells: int, iterations: i
         out_d = np.array([_intersect(distorted_lines[k - 1], distorted_lines[k]) for k in range(4)])
         delta = border_dilation(img, out_d, black, iterations, inner_edge=inner_edge)
     return out, float(np.sqrt(var.mean())), delta
+
+
+def _outer_edge_step(img: np.ndarray, pts: np.ndarray, n: np.ndarray, window: np.ndarray,
+                     shift: np.ndarray, min_contrast: float) -> tuple[np.ndarray, np.ndarray]:
+    """Along the outward normal ``n`` through ``pts + shift n``, where each profile over
+    ``window`` (px) crosses the mean of its two ends (dark inside, light outside), and
+    whether it has ``min_contrast`` between them (else its step is 0)."""
+    base = pts + shift[:, None] * n
+    samples = base[:, None, :] + window[None, :, None] * n  # (m, k, 2)
+    prof = cv2.remap(img, samples[..., 0].astype(np.float32), samples[..., 1].astype(np.float32),
+                     cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+    dark, light = prof[:, :2].mean(axis=1), prof[:, -2:].mean(axis=1)
+    level = 0.5 * (dark + light)
+    rows = np.arange(len(pts))
+    j = np.clip(np.argmax(prof >= level[:, None], axis=1), 1, len(window) - 1)
+    p0, p1 = prof[rows, j - 1], prof[rows, j]
+    rise = p1 - p0
+    frac = np.clip((level - p0) / np.where(np.abs(rise) > 1e-6, rise, 1e-6), 0.0, 1.0)
+    ok = light - dark > min_contrast
+    return np.where(ok, window[j - 1] + frac * (window[j] - window[j - 1]), 0.0), ok
 
 
 def _fit_line(pts: np.ndarray) -> np.ndarray:
@@ -375,7 +397,7 @@ def border_dilation(img: np.ndarray, quad: np.ndarray, black: np.ndarray, iterat
         width = (a - pred) @ n  # predicted border width at each point (px, positive)
         if np.median(width) < min_cell_px:
             continue  # a white bit this thin is blurred by its neighbours: no reliable edge
-        half = float(np.clip(0.45 * np.median(width), 0.5, 4.0))
+        half = float(np.clip(0.45 * np.median(width), 0.5, 8.0))
         offs = np.arange(-half, half + 1e-9, 0.125 if half < 1.0 else 0.25)
         rows = np.arange(len(pred))
         mid = 0.5 * (offs[1:] + offs[:-1])
