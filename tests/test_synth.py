@@ -329,6 +329,48 @@ def test_stills_preset_writes_jpegs(tmp_path: Path) -> None:
     assert scan.info.limb == "TF"
 
 
+def test_photo_condition_options(tmp_path: Path) -> None:
+    """--markers, --lens-blur, --sharpen and --shading (the conditions of real photos):
+    scan.yaml names the dictionary and size, the markers.json truth has that size, and the
+    stills carry the blur, the sharpening halo and the light fall-off."""
+    out = tmp_path / "p"
+    assert cli.main(["synth", "--phantom", "tt-conical", "--preset", "photo", "--size", "400x300",
+                     "--shots", "1", "--markers", "DICT_6X6_250:30", "--lens-blur", "1.5", "--sharpen", "1",
+                     "--shading", "0.5", "--out", str(out)]) == 0
+    scan = inspect_folder(out)
+    assert (scan.info.markers.dictionary, scan.info.markers.size_mm) == ("DICT_6X6_250", 30.0)
+    truth = json.loads((out / "ground_truth" / "markers.json").read_text())["markers"]
+    c = np.array(truth["0"])
+    assert float(np.linalg.norm(c[1] - c[0])) == pytest.approx(30.0)
+    assert json.loads((out / "ground_truth" / "synth.json").read_text())["config"]["shading"] == 0.5
+
+
+def test_photo_condition_imperfections() -> None:
+    from limbscan.synth import imperfections as imp
+
+    rng = np.random.default_rng(3)
+    flat = np.full((60, 80, 3), 0.5, np.float32)
+    shaded = imp.apply_shading(flat, 0.6, rng)
+    assert shaded.max() <= 0.5 + 1e-6 and shaded.min() == pytest.approx(0.5 * 0.4, abs=0.02)
+    step = np.zeros((40, 40, 3), np.float32)
+    step[:, 20:] = 1.0
+    blurred = imp.apply_lens_blur(step, 2.0)
+    assert 0.05 < blurred[20, 18, 0] < 0.45 and blurred.mean() == pytest.approx(step.mean(), abs=1e-3)
+    edge = np.full((40, 40, 3), 60, np.uint8)
+    edge[:, 20:] = 190
+    sharp = imp.apply_sharpening(cv2.GaussianBlur(edge, (0, 0), 1.0), 1.0)
+    assert sharp[20, 22, 0] > 190 and sharp[20, 17, 0] < 60  # halos on both sides
+
+
+def test_bad_photo_condition_options(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    for extra, words in ((["--shading", "1.5"], "shading 1.5 is not in [0, 0.9]"),
+                         (["--markers", "DICT_4X4_50:0"], "must be positive")):
+        code = cli.main(["synth", "--phantom", "tt-conical", "--out", str(tmp_path / "o"), *extra])
+        err = capsys.readouterr().err.strip()
+        assert code != 0 and words in err and len(err.splitlines()) == 1
+        assert not (tmp_path / "o").exists()
+
+
 # --- errors -----------------------------------------------------------------------------------
 
 @pytest.mark.parametrize("phantom, words", [

@@ -28,6 +28,14 @@ def _pair(text: str) -> tuple[float, float]:
     return k1, k2
 
 
+def _markers(text: str) -> tuple[str, float]:
+    try:
+        name, size = text.rsplit(":", 1)
+        return name, float(size)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(f"expected DICTIONARY:SIZE_MM, got '{text}'") from exc
+
+
 def add_parser(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -> None:
     p = sub.add_parser(
         "synth", parents=[common], help="render a synthetic scan with exact ground truth",
@@ -53,6 +61,15 @@ def add_parser(sub: argparse._SubParsersAction, common: argparse.ArgumentParser)
     p.add_argument("--crf", type=int, default=None, help="x264 quality (lower is better)")
     p.add_argument("--mask-every", type=int, default=None, metavar="N",
                    help="ground-truth masks for every N-th frame")
+    p.add_argument("--markers", type=_markers, default=None, metavar="DICT:MM",
+                   help="marker dictionary and side, e.g. DICT_6X6_250:30 (default DICT_4X4_50:20)")
+    p.add_argument("--lens-blur", type=float, default=None, metavar="SIGMA",
+                   help="Gaussian lens blur of every frame, SIGMA px in linear light (defocus)")
+    p.add_argument("--sharpen", type=float, default=None, metavar="AMOUNT",
+                   help="unsharp mask on the encoded frames (a phone's processing), e.g. 1.0")
+    p.add_argument("--shading", type=float, default=None, metavar="DEPTH",
+                   help="uneven light: each frame darkened by up to DEPTH (0-0.9) along a "
+                        "random direction, e.g. 0.5")
     p.set_defaults(func=main)
 
 
@@ -62,8 +79,11 @@ def main(args: argparse.Namespace) -> int:
     overrides: dict[str, object] = {
         "duration_s": args.duration, "shots": args.shots, "distortion": args.distortion,
         "blur_fraction": 0.0 if args.no_blur else args.blur_fraction, "crf": args.crf,
-        "mask_every": args.mask_every,
+        "mask_every": args.mask_every, "lens_blur_px": args.lens_blur, "sharpen": args.sharpen,
+        "shading": args.shading,
     }
+    if args.markers is not None:
+        overrides["marker_dictionary"], overrides["marker_size_mm"] = args.markers
     if args.size is not None:
         overrides["width"], overrides["height"] = args.size
     if args.no_noise:

@@ -37,6 +37,30 @@ def apply_motion_blur(img: np.ndarray, length_px: float, angle_rad: float) -> np
     return cv2.filter2D(img, -1, k, borderType=cv2.BORDER_REFLECT)
 
 
+def apply_lens_blur(img: np.ndarray, sigma_px: float) -> np.ndarray:
+    """A Gaussian lens blur (defocus) of the linear-light image."""
+    return cv2.GaussianBlur(img, (0, 0), sigma_px, borderType=cv2.BORDER_REFLECT)
+
+
+def apply_shading(img: np.ndarray, depth: float, rng: np.random.Generator) -> np.ndarray:
+    """Uneven light on the linear-light image: it falls off smoothly by up to ``depth``
+    along a random direction across the frame (a window on one side, a lamp's fall-off)."""
+    h, w = img.shape[:2]
+    a = rng.uniform(0.0, 2.0 * np.pi)
+    y, x = np.mgrid[0:h, 0:w].astype(np.float32)
+    u = ((x - w / 2) * np.cos(a) + (y - h / 2) * np.sin(a)) / (0.5 * np.hypot(w, h))  # -1..1
+    gain = 1.0 - depth * 0.5 * (1.0 + np.sin(0.5 * np.pi * np.clip(u, -1.0, 1.0)))
+    return img * gain.astype(np.float32)[..., None]
+
+
+def apply_sharpening(img: np.ndarray, amount: float, radius_px: float = 1.5) -> np.ndarray:
+    """An unsharp mask on the encoded uint8 image, as a phone's processing sharpens (halos
+    on both sides of every edge)."""
+    f = img.astype(np.float32)
+    f += amount * (f - cv2.GaussianBlur(f, (0, 0), radius_px))
+    return np.clip(np.rint(f), 0, 255).astype(np.uint8)
+
+
 def apply_exposure_and_noise(img: np.ndarray, gain: float, rng: np.random.Generator | None,
                              read_sigma: float, shot_scale: float) -> np.ndarray:
     """Scale the linear-light image ``img`` (float, [0, 1]) by ``gain``, encode it with the

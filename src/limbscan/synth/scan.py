@@ -93,6 +93,18 @@ class SynthConfig:
     """Pipeline preset written to scan.yaml."""
     skin_tone: int | None = None
     """Index into texture.SKIN_TONES (None: chosen by the seed)."""
+    marker_dictionary: str = "DICT_4X4_50"
+    """ArUco dictionary of the printed markers (written to scan.yaml)."""
+    marker_size_mm: float = 20.0
+    """Printed marker side (mm, written to scan.yaml)."""
+    lens_blur_px: float = 0.0
+    """Gaussian lens blur (sigma, px) of every frame in linear light: defocus (0: none)."""
+    sharpen: float = 0.0
+    """Unsharp-mask amount on the encoded frames (radius 1.5 px), as phones process their
+    images (0: none)."""
+    shading: float = 0.0
+    """Uneven light: each frame's linear light falls off by up to this fraction along a
+    random direction across the image (0: none)."""
 
     @property
     def n_frames(self) -> int:
@@ -124,6 +136,12 @@ def preset_config(preset: str, **overrides: Any) -> SynthConfig:
         raise InputError("the scan would have no frames", "use a positive duration or shot count")
     if not 0.0 <= cfg.blur_fraction <= 1.0:
         raise InputError(f"blur fraction {cfg.blur_fraction} is not in [0, 1]")
+    if not 0.0 <= cfg.shading <= 0.9:
+        raise InputError(f"shading {cfg.shading} is not in [0, 0.9]")
+    if cfg.lens_blur_px < 0 or cfg.sharpen < 0:
+        raise InputError("lens blur and sharpening must not be negative")
+    if cfg.marker_size_mm <= 0:
+        raise InputError(f"marker size {cfg.marker_size_mm} mm must be positive")
     return cfg
 
 
@@ -251,7 +269,7 @@ def _render(phantom: Phantom, phantom_name: str, preset: str, cfg: SynthConfig, 
 
 def _render_into(tmp: Path, phantom: Phantom, phantom_name: str, cfg: SynthConfig, seed: int, t0: float,
                  preset: str) -> SynthResult:
-    layout = mb.layout()
+    layout = mb.layout(cfg.marker_dictionary, cfg.marker_size_mm)
     camera = cm.intrinsics(cfg.width, cfg.height, cfg.focal_equiv_mm, cfg.distortion)
     records, distance = plan_frames(cfg, phantom, seed)
     texels = min(cfg.texels_per_mm, max(2.0, 2.0 * camera.fx / (distance - phantom.base_radius_mm)))
@@ -279,10 +297,16 @@ def _render_into(tmp: Path, phantom: Phantom, phantom_name: str, cfg: SynthConfi
                 name = frame_name(rec.index)
                 write_image(gt / "masks" / "object" / name, np.where(ids >= ID_BASE, 255, 0).astype(np.uint8))
                 write_image(gt / "masks" / "limb" / name, np.where(ids == ID_LIMB, 255, 0).astype(np.uint8))
+            if cfg.lens_blur_px > 0:
+                img = imp.apply_lens_blur(img, cfg.lens_blur_px)
             if rec.blur_px > 0:
                 img = imp.apply_motion_blur(img, rec.blur_px, np.radians(rec.blur_angle_deg))
+            if cfg.shading > 0:
+                img = imp.apply_shading(img, cfg.shading, np.random.default_rng([seed, 17, rec.index]))
             noise_rng = np.random.default_rng([seed, 13, rec.index])
             img = imp.apply_exposure_and_noise(img, rec.gain, noise_rng, cfg.noise_sigma, cfg.shot_noise)
+            if cfg.sharpen > 0:
+                img = imp.apply_sharpening(img, cfg.sharpen)
             if writer is not None:
                 writer.write(img)
             else:

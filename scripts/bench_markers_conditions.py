@@ -1,0 +1,86 @@
+"""Stage C under the conditions of real photographs, on `limbscan synth` photo scans.
+
+Real photos of the printed base bring what the `ci` renders do not: other dictionaries and
+marker sizes (set in ``scan.yaml``), defocus, a phone's sharpening and uneven light. For
+each condition a stills scan of one phantom is rendered (``--preset photo`` at a reduced
+size, cached in ``--cache``), stage A and stage C run with the scan's own preset (as
+``limbscan run`` would) and the map is compared with the ground truth (the metrics of
+``scripts/bench_markers.py``). The issue's requirements for real photos: the map stays
+planar where the tags are (planarity RMS), every image's reprojection RMS stays under 1 px;
+and the ``ci`` accuracy targets are listed alongside.
+
+Writes ``bench_markers_conditions.json`` and ``.md`` to ``--out``.
+
+    python scripts/bench_markers_conditions.py --out bench
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+from typing import Any
+
+from bench_markers import bench_one
+
+from limbscan.cli import main as cli_main
+from limbscan.fileio import write_json, write_text
+
+CONDITIONS: dict[str, list[str]] = {
+    "photo (DICT_4X4_50, 20 mm)": [],
+    "DICT_6X6_250, 30 mm": ["--markers", "DICT_6X6_250:30"],
+    "DICT_5X5_100, 15 mm": ["--markers", "DICT_5X5_100:15"],
+    "lens blur 1 px": ["--lens-blur", "1.0"],
+    "lens blur 2 px": ["--lens-blur", "2.0"],
+    "sharpened (unsharp mask 1.0)": ["--sharpen", "1.0"],
+    "uneven light (60 % fall-off)": ["--shading", "0.6"],
+    "all: 6x6 30 mm, blur 1 px, sharpened, uneven light": [
+        "--markers", "DICT_6X6_250:30", "--lens-blur", "1.0", "--sharpen", "1.0", "--shading", "0.5"],
+}
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--phantom", default="tt-conical")
+    ap.add_argument("--size", default="2000x1500", help="still size (the photo preset: 4000x3000)")
+    ap.add_argument("--shots", type=int, default=30)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--conditions", nargs="+", default=None, help="names from the list (default: all)")
+    ap.add_argument("--cache", type=Path, default=Path("/tmp/limbscan-cache/conditions"))
+    ap.add_argument("--out", type=Path, default=Path("/tmp/limbscan-bench/markers-conditions"))
+    args = ap.parse_args()
+    results: dict[str, Any] = {}
+    for k, (name, extra) in enumerate(CONDITIONS.items()):
+        if args.conditions and name not in args.conditions:
+            continue
+        folder = args.cache / f"{args.phantom}-photo-{args.size}-{args.shots}-{args.seed}-c{k}"
+        if not (folder / "ground_truth" / "markers.json").is_file():
+            code = cli_main(["synth", "--phantom", args.phantom, "--preset", "photo", "--size", args.size,
+                             "--shots", str(args.shots), "--seed", str(args.seed), "--out", str(folder),
+                             "--overwrite", *extra])
+            if code != 0:
+                print(f"synth {name} failed ({code})", file=sys.stderr)
+                continue
+        r = bench_one(folder, 0, preset="photo")
+        results[name] = {"synth_options": extra, **r}
+        print(name, {key: r[key] for key in ("corner_rms_rigid_mm", "scale_error_percent", "frame_rms_max_px",
+                                              "planarity_rms_mm")}, flush=True)
+    write_json(args.out / "bench_markers_conditions.json",
+               {"phantom": args.phantom, "size": args.size, "shots": args.shots, "seed": args.seed,
+                "requirements": {"frame_rms_max_px": 1.0},
+                "targets_ci": {"corner_rms_rigid_mm": 0.05, "scale_error_percent": 0.05,
+                               "camera_centre_median_mm": 0.5, "rotation_median_deg": 0.1},
+                "results": results})
+    keys = ["frames_used", "tags_mapped", "corner_rms_rigid_mm", "scale_error_percent", "planarity_rms_mm",
+            "frame_rms_max_px", "camera_centre_median_mm", "rotation_median_deg", "stage_seconds"]
+    lines = ["| condition | " + " | ".join(keys) + " |", "|" + "---|" * (len(keys) + 1)]
+    for name, r in results.items():
+        lines.append(f"| {name} | " + " | ".join(f"{r[key]:.4g}" if isinstance(r[key], float) else str(r[key])
+                                               for key in keys) + " |")
+    write_text(args.out / "bench_markers_conditions.md", "\n".join(lines) + "\n")
+    print("\n".join(lines))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
