@@ -74,7 +74,8 @@ def linear_light_blur(img: np.ndarray, sigma: float) -> np.ndarray:
 
 def bench_one(folder: Path, every: int, correct_dilation: bool = True, tone: str = "linear",
               linear_blur: float = 0.0, preset: str = "ci",
-              dilation_edge: str | None = None) -> dict[str, Any]:
+              dilation_edge: str | None = None, markers_options: dict[str, Any] | None = None,
+              ) -> dict[str, Any]:
     truth_m = read_json(folder / "ground_truth" / "markers.json")
     truth_c = read_json(folder / "ground_truth" / "cameras.json")
     gt_frames = {f["index"]: f for f in truth_c["frames"]}
@@ -99,7 +100,7 @@ def bench_one(folder: Path, every: int, correct_dilation: bool = True, tone: str
         # the preset's stage C settings (e.g. markers.dilation_edge), as the pipeline runs
         markers_cfg = dataclasses.replace(
             load_preset(preset).markers, correct_dilation=correct_dilation, image_tone=tone,
-            **({"dilation_edge": dilation_edge} if dilation_edge else {}))
+            **({"dilation_edge": dilation_edge} if dilation_edge else {}), **(markers_options or {}))
         if every > 0:
             frames = Stage("frames", frames_stage, ("frames",))
             config = PipelineConfig(markers=markers_cfg)

@@ -21,6 +21,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
+import yaml
 from bench_markers import bench_one
 
 from limbscan.cli import main as cli_main
@@ -47,8 +48,11 @@ def main() -> int:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--conditions", nargs="+", default=None, help="names from the list (default: all)")
     ap.add_argument("--cache", type=Path, default=Path("/tmp/limbscan-cache/conditions"))
+    ap.add_argument("--markers-option", action="append", default=[], metavar="KEY=VALUE",
+                    help="a markers: config value over the photo preset's, e.g. common_level=true")
     ap.add_argument("--out", type=Path, default=Path("/tmp/limbscan-bench/markers-conditions"))
     args = ap.parse_args()
+    options = {key: yaml.safe_load(value) for key, value in (o.split("=", 1) for o in args.markers_option)}
     results: dict[str, Any] = {}
     for k, (name, extra) in enumerate(CONDITIONS.items()):
         if args.conditions and name not in args.conditions:
@@ -61,12 +65,13 @@ def main() -> int:
             if code != 0:
                 print(f"synth {name} failed ({code})", file=sys.stderr)
                 continue
-        r = bench_one(folder, 0, preset="photo")
+        r = bench_one(folder, 0, preset="photo", markers_options=options)
         results[name] = {"synth_options": extra, **r}
         print(name, {key: r[key] for key in ("corner_rms_rigid_mm", "scale_error_percent", "frame_rms_max_px",
                                               "planarity_rms_mm")}, flush=True)
     write_json(args.out / "bench_markers_conditions.json",
                {"phantom": args.phantom, "size": args.size, "shots": args.shots, "seed": args.seed,
+                "markers_options": options,
                 "requirements": {"frame_rms_max_px": 1.0},
                 "targets_ci": {"corner_rms_rigid_mm": 0.05, "scale_error_percent": 0.05,
                                "camera_centre_median_mm": 0.5, "rotation_median_deg": 0.1},

@@ -297,6 +297,34 @@ def test_other_dictionary_and_size_from_scan_yaml(tmp_path: Path) -> None:
 
 
 # ---------------------------------------------------------------------------- errors
+def test_blurred_scan_warns_that_its_scale_is_uncertain(tmp_path: Path,
+                                                        caplog: pytest.LogCaptureFixture) -> None:
+    """Markers of ~7 px cells under a 2.5 px lens blur (in linear light, then sRGB): the
+    dilation cannot be measured reliably, the freely re-triangulated sides spread by ~0.7 %
+    and some frames fit the map worse than 1 px; the stage says so (log and report). The
+    same views unblurred give no warning."""
+    from limbscan import srgb
+
+    centres = ring(RING_IDS)
+    sharp = render_frames(centres, orbit(10, seed=2))
+    for name, images in (("sharp", sharp),
+                         ("blurred", [srgb.to_srgb8(cv2.GaussianBlur(srgb.to_linear(i), (0, 0), 2.5))
+                                      for i in sharp])):
+        scan, scan_input = make_scan(tmp_path / name, images)
+        caplog.clear()
+        run_markers(scan, scan_input)
+        report = read_json(scan.markers_report)
+        spread = report["scale_consistency"]["relative_spread_percent"]
+        if name == "sharp":
+            assert report["warnings"] == [] and spread < 0.05
+            continue
+        assert spread > 0.2 and report["frame_rms_px"]["max"] > 1.0
+        assert len(report["warnings"]) == 2
+        assert "corners disagree" in report["warnings"][0] and "refocus" in report["warnings"][0]
+        assert "worse than 1.0 px" in report["warnings"][1]
+        assert sum("corners disagree" in r.getMessage() for r in caplog.records) == 1
+
+
 def test_error_no_markers_suggests_dictionary(tmp_path: Path) -> None:
     centres = ring(RING_IDS)
     images = render_frames(centres, orbit(5, seed=6), dictionary="DICT_5X5_50")

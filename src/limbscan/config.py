@@ -154,6 +154,12 @@ class MarkersConfig:
     """With ``correct_dilation``, remove each tag's own measured dilation (blur and defocus
     vary across an image) instead of the image's median; tags whose inner edges cannot be
     measured (borders under 4 px) get the median. The ``ci`` preset: see the README, Stage C."""
+    warn_side_spread_percent: float = 0.2
+    """Warn (log and ``report.json`` ``warnings``) when the tags' freely re-triangulated
+    sides spread by more than this (%): corners that disagree this much (blurred, small or
+    bent markers) leave the scale uncertain by about as much."""
+    warn_frame_rms_px: float = 1.0
+    """Warn when a frame's corner reprojection RMS exceeds this (px)."""
     unmeasured_dilation_sigma_factor: float = 10.0
     """With ``correct_dilation``, frames whose own dilation cannot be measured (markers
     too small for the inner border edges) get the scan's median and their corner

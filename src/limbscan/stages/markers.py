@@ -18,7 +18,7 @@ import cv2
 import numpy as np
 
 from limbscan import aruco
-from limbscan.config import PipelineConfig, from_dict
+from limbscan.config import MarkersConfig, PipelineConfig, from_dict
 from limbscan.errors import ConfigError, StageError
 from limbscan.fileio import read_json, write_bytes, write_json
 from limbscan.inputs import CameraIntrinsics, ScanInput
@@ -174,6 +174,9 @@ def map_markers(scan: ScanFolder, config: PipelineConfig, scan_input: ScanInput)
                                "used": sum(1 for n in full.cameras if n in extra_names)}
     report["outline_dilation"] = dilation_report
     report["outline_dilation_per_frame_px"] = {n: round(v, 4) for n, v in sorted(dilations.items())}
+    report["warnings"] = quality_warnings(report, cfg)
+    for w in report["warnings"]:
+        log.warning("%s", w)
     write_json(scan.markers_report, report)
     write_bytes(scan.markers_plot, plot_map(m))
     log.info("marker map: %d tags, %d/%d frames (and %d/%d marker frames), RMS %.3f px, "
@@ -277,6 +280,25 @@ def build_report(m: aruco.MarkerMap, sol: aruco.MapSolution, frames: list[Path],
             "mean_error_percent": float(100 * (sides.mean() / m.size_mm - 1)) if len(sides) else None,
         },
     }
+
+
+def quality_warnings(report: dict[str, Any], cfg: MarkersConfig) -> list[str]:
+    """What in a solved map says its scale cannot be trusted to the usual 0.05 %."""
+    out = []
+    spread = report["scale_consistency"]["relative_spread_percent"]
+    per_frame = report["frame_rms_px"]["per_frame"]
+    worst = max(per_frame, key=per_frame.get) if per_frame else None
+    over = [n for n, e in per_frame.items() if e > cfg.warn_frame_rms_px]
+    if spread is not None and spread > cfg.warn_side_spread_percent:
+        out.append(f"the markers' corners disagree: their sides re-triangulated freely spread by "
+                   f"{spread:.2f} % (over {cfg.warn_side_spread_percent} %), so the scale is uncertain by "
+                   "about as much; markers blurred, too small in the image or not flat: refocus on the "
+                   "base, film closer or print larger markers")
+    if worst is not None and over:
+        out.append(f"{len(over)} frame(s) fit the marker map worse than {cfg.warn_frame_rms_px} px "
+                   f"(worst {per_frame[worst]:.2f} px, {worst}): blurred or moving markers, or "
+                   "intrinsics that do not fit this camera (check camera.yaml)")
+    return out
 
 
 def plot_map(m: aruco.MarkerMap) -> bytes:
