@@ -36,6 +36,7 @@ from typing import Any
 import av
 import cv2
 import numpy as np
+import yaml
 from scipy.spatial.transform import Rotation
 
 from limbscan import srgb
@@ -178,8 +179,11 @@ def main() -> int:
     ap.add_argument("--linear-blur", type=float, default=0.0, metavar="SIGMA",
                     help="degrade the frames: Gaussian blur of SIGMA px in linear light, "
                          "then the sRGB tone curve (as a real camera)")
+    ap.add_argument("--markers-option", action="append", default=[], metavar="KEY=VALUE",
+                    help="a markers: config value over the preset's, e.g. dilation_per_tag=true")
     ap.add_argument("--out", type=Path, default=Path("/tmp/limbscan-bench/markers"))
     args = ap.parse_args()
+    options = {key: yaml.safe_load(value) for key, value in (o.split("=", 1) for o in args.markers_option)}
     results: dict[str, Any] = {}
     for ph in args.phantoms:
         folder = args.cache / f"{ph}-{args.preset}-{args.seed}"
@@ -190,7 +194,7 @@ def main() -> int:
                 print(f"synth {ph} failed ({code})", file=sys.stderr)
                 continue
         results[ph] = bench_one(folder, args.every, args.correct_dilation, args.tone,
-                                args.linear_blur, args.preset, args.dilation_edge)
+                                args.linear_blur, args.preset, args.dilation_edge, options)
         print(ph, json.dumps(results[ph], indent=1))
     targets = {"corner_rms_rigid_mm": 0.05, "camera_centre_median_mm": 0.5, "scale_error_percent": 0.05,
                "rotation_median_deg": 0.1}
@@ -199,6 +203,7 @@ def main() -> int:
                                                  "image_tone": args.tone,
                                                  "dilation_edge": args.dilation_edge or "preset",
                                                  "linear_blur_px": args.linear_blur,
+                                                 "markers_options": options,
                                                  "every": args.every, "targets": targets, "results": results})
     keys = ["frames_used", "marker_frames_used", "tags_mapped", "corner_rms_rigid_mm", "corner_rms_direct_mm",
             "scale_error_percent", "centre_distance_error_percent", "camera_centre_median_mm",
