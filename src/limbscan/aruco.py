@@ -90,7 +90,8 @@ class MarkerDetector:
     def __init__(self, dictionary: str, expected_ids: Iterable[int] | None = None,
                  min_side_px: float = 8.0, min_side_ratio: float = 0.2, min_cell_px: float = 2.0,
                  correct_dilation: bool = False, tone: str = "linear",
-                 inner_edge: str = "level", dilation_per_tag: bool = False) -> None:
+                 inner_edge: str = "level", dilation_per_tag: bool = False,
+                 common_level: bool = False) -> None:
         self.dictionary_name = dictionary
         self.dictionary = get_dictionary(dictionary)
         n = dictionary_size(self.dictionary)
@@ -105,6 +106,7 @@ class MarkerDetector:
         self.min_cell_px = min_cell_px
         self.correct_dilation = correct_dilation
         self.dilation_per_tag = dilation_per_tag
+        self.common_level = common_level
         if inner_edge not in ("level", "centroid"):
             raise ConfigError(f"unknown inner-edge method {inner_edge!r}", "use 'level' or 'centroid'")
         self.inner_edge = inner_edge
@@ -157,7 +159,7 @@ class MarkerDetector:
             undistort = (K, dist) if K is not None and dist is not None and np.any(dist != 0) else None
             refined = refine_corners(edges, quads[0], self.dictionary.markerSize + 2, undistort=undistort,
                                      black=self._cells(tag_id) if self.correct_dilation else None,
-                                     inner_edge=self.inner_edge)
+                                     inner_edge=self.inner_edge, common_level=self.common_level)
             if refined is None:
                 out.rejected.append({"id": tag_id, "reason": "edges not straight (occluded or damaged)"})
                 continue
@@ -201,7 +203,7 @@ def refine_corners(gray: np.ndarray, quad: np.ndarray, cells: int, iterations: i
                    max_line_rms_px: float = 0.35,
                    undistort: tuple[np.ndarray, np.ndarray] | None = None,
                    black: np.ndarray | None = None, min_window_px: float = 1.25,
-                   min_contrast: float = 5.0, inner_edge: str = "level",
+                   min_contrast: float = 5.0, inner_edge: str = "level", common_level: bool = False,
                    ) -> tuple[np.ndarray, float, float | None] | None:
     """Corners as intersections of straight lines fitted to the four outer edges.
 
@@ -213,7 +215,8 @@ def refine_corners(gray: np.ndarray, quad: np.ndarray, cells: int, iterations: i
     (unbiased for any symmetric blur; profiles with less than ``min_contrast`` grey
     levels between the ends stay put, except that a first search reaches 0.9 cells
     outward for them: blurred markers are detected up to half a cell inside their
-    outline). On `limbscan synth` frames against the projected ground truth
+    outline; with ``common_level`` each side is then located once more at one grey level,
+    the median of its profiles' mid-levels). On `limbscan synth` frames against the projected ground truth
     this keeps the edges of 16-30 px markers within +0.007 px of the truth; the
     centroid of the gradient over the former +-0.5 px minimum window pulled markers
     under 20 px inward by 0.03 px (0.4 % of their size, the whole map's scale
@@ -235,6 +238,7 @@ def refine_corners(gray: np.ndarray, quad: np.ndarray, cells: int, iterations: i
     max_line_rms_px = max(max_line_rms_px, 0.015 * side)
     centre = quad.mean(axis=0)
     lines = []
+    levels: list[float | None] = []
     fits: list[tuple[np.ndarray, np.ndarray, float, int, float]] = []
     distorted_lines: list[np.ndarray] = []
     for k in range(4):
@@ -252,17 +256,30 @@ def refine_corners(gray: np.ndarray, quad: np.ndarray, cells: int, iterations: i
         ts = np.linspace(0.2, 0.8, max(6, int(np.linalg.norm(b - a) / 1.5)))
         pts = a + ts[:, None] * (b - a)
         shift = np.zeros(len(pts))
-        _, seen = _outer_edge_step(img, pts, n, offs, shift, min_contrast)
+        _, seen, _ = _outer_edge_step(img, pts, n, offs, shift, min_contrast)
         if not seen.all():
             # no edge in the window: on blurred markers the detector's quad can sit half a
             # border cell inside the outline; search outward over most of the white margin
             reach = float(np.clip(0.9 * cell_px, half, 8.0))
-            step, _ = _outer_edge_step(img, pts, n, np.arange(-half, reach + 1e-9, step_px), shift,
-                                       min_contrast)
+            step, _, _ = _outer_edge_step(img, pts, n, np.arange(-half, reach + 1e-9, step_px), shift,
+                                          min_contrast)
             shift = np.where(seen, 0.0, step)
         for _ in range(iterations):
-            step, _ = _outer_edge_step(img, pts, n, offs, shift, min_contrast)
+            step, _, _ = _outer_edge_step(img, pts, n, offs, shift, min_contrast)
             shift += np.clip(step, -1.0, 1.0)
+        side_level = None
+        if common_level:
+            # one grey level for the whole side (the median of its profiles' mid-levels)
+            # instead of each profile's own two-sample ends, which noise and, under blur,
+            # the next edge 0.45 cells away pull about; the inner edges of its border
+            # ('level') are located at the same level
+            _, seen, mids = _outer_edge_step(img, pts, n, offs, shift, min_contrast)
+            if seen.any():
+                side_level = float(np.median(mids[seen]))
+                for _ in range(iterations):
+                    step, _, _ = _outer_edge_step(img, pts, n, offs, shift, min_contrast, side_level)
+                    shift += np.clip(step, -1.0, 1.0)
+        levels.append(side_level)
         good = np.abs(shift) < max(3.0, 0.75 * cell_px)
         if good.sum() < max(4, 0.6 * len(pts)):
             return None
@@ -299,12 +316,14 @@ def refine_corners(gray: np.ndarray, quad: np.ndarray, cells: int, iterations: i
     delta = None
     if black is not None:
         out_d = np.array([_intersect(distorted_lines[k - 1], distorted_lines[k]) for k in range(4)])
-        delta = border_dilation(img, out_d, black, iterations, inner_edge=inner_edge)
+        delta = border_dilation(img, out_d, black, iterations, inner_edge=inner_edge,
+                                levels=levels if common_level else None)
     return out, float(np.sqrt(var.mean())), delta
 
 
 def _outer_edge_step(img: np.ndarray, pts: np.ndarray, n: np.ndarray, window: np.ndarray,
-                     shift: np.ndarray, min_contrast: float) -> tuple[np.ndarray, np.ndarray]:
+                     shift: np.ndarray, min_contrast: float, level: float | None = None,
+                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Along the outward normal ``n`` through ``pts + shift n``, where each profile over
     ``window`` (px) crosses the mean of its two ends (dark inside, light outside), and
     whether it has ``min_contrast`` between them (else its step is 0)."""
@@ -313,14 +332,15 @@ def _outer_edge_step(img: np.ndarray, pts: np.ndarray, n: np.ndarray, window: np
     prof = cv2.remap(img, samples[..., 0].astype(np.float32), samples[..., 1].astype(np.float32),
                      cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
     dark, light = prof[:, :2].mean(axis=1), prof[:, -2:].mean(axis=1)
-    level = 0.5 * (dark + light)
+    mid = 0.5 * (dark + light)
+    lv = mid if level is None else np.full(len(pts), level)
     rows = np.arange(len(pts))
-    j = np.clip(np.argmax(prof >= level[:, None], axis=1), 1, len(window) - 1)
+    j = np.clip(np.argmax(prof >= lv[:, None], axis=1), 1, len(window) - 1)
     p0, p1 = prof[rows, j - 1], prof[rows, j]
     rise = p1 - p0
-    frac = np.clip((level - p0) / np.where(np.abs(rise) > 1e-6, rise, 1e-6), 0.0, 1.0)
+    frac = np.clip((lv - p0) / np.where(np.abs(rise) > 1e-6, rise, 1e-6), 0.0, 1.0)
     ok = light - dark > min_contrast
-    return np.where(ok, window[j - 1] + frac * (window[j] - window[j - 1]), 0.0), ok
+    return np.where(ok, window[j - 1] + frac * (window[j] - window[j - 1]), 0.0), ok, mid
 
 
 def _fit_line(pts: np.ndarray) -> np.ndarray:
@@ -350,7 +370,8 @@ def _edge_offsets(uv: np.ndarray) -> np.ndarray:
 
 def border_dilation(img: np.ndarray, quad: np.ndarray, black: np.ndarray, iterations: int = 3,
                     min_samples: int = 6, min_cell_px: float = 4.0,
-                    min_contrast: float = 5.0, inner_edge: str = "level") -> float | None:
+                    min_contrast: float = 5.0, inner_edge: str = "level",
+                    levels: Sequence[float | None] | None = None) -> float | None:
     """How far (px) the black of a marker reaches beyond its true outline.
 
     Blur followed by a non-linear tone curve (every camera), or toner spread on the
@@ -412,6 +433,8 @@ def border_dilation(img: np.ndarray, quad: np.ndarray, black: np.ndarray, iterat
                 # profile crosses the mean of its two ends, as the outer edges are located
                 light, dark = prof[:, :2].mean(axis=1), prof[:, -2:].mean(axis=1)
                 level = 0.5 * (dark + light)
+                if levels is not None and levels[k] is not None:
+                    level = np.full(len(pred), levels[k])
                 j = np.clip(np.argmax(prof <= level[:, None], axis=1), 1, len(offs) - 1)
                 p0, p1 = prof[rows, j - 1], prof[rows, j]
                 fall = p0 - p1

@@ -154,6 +154,11 @@ class MarkersConfig:
     """With ``correct_dilation``, remove each tag's own measured dilation (blur and defocus
     vary across an image) instead of the image's median; tags whose inner edges cannot be
     measured (borders under 4 px) get the median. The ``ci`` preset: see the README, Stage C."""
+    common_level: bool = False
+    """Locate each marker side's outer edge at one grey level, the median of its profiles'
+    mid-levels, instead of each profile at the mean of its own two-sample ends (and, with
+    ``dilation_edge: level``, the inner edges of that side's border at the same level). The
+    ``ci`` preset (with ``centroid``): see the README, Stage C."""
     warn_side_spread_percent: float = 0.2
     """Warn (log and ``report.json`` ``warnings``) when the tags' freely re-triangulated
     sides spread by more than this (%): corners that disagree this much (blurred, small or

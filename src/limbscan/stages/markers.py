@@ -98,7 +98,8 @@ def map_markers(scan: ScanFolder, config: PipelineConfig, scan_input: ScanInput)
     detector = aruco.MarkerDetector(spec.dictionary, cfg.marker_ids or None, cfg.min_marker_px,
                                     correct_dilation=cfg.correct_dilation, tone=cfg.image_tone,
                                     inner_edge=cfg.dilation_edge,
-                                    dilation_per_tag=cfg.dilation_per_tag)
+                                    dilation_per_tag=cfg.dilation_per_tag,
+                                    common_level=cfg.common_level)
 
     observations: dict[str, aruco.FrameObservations] = {}
     sigmas: dict[str, dict[int, float]] = {}
