@@ -271,6 +271,58 @@ def test_stage_recovers_map_and_cameras(tmp_path: Path) -> None:
     assert all(c["n_tags"] >= 3 for c in cams.values())
 
 
+def test_stage_maps_tags_that_are_not_coplanar(tmp_path: Path) -> None:
+    """Tags lifted by up to 4 mm and tilted by up to 6 degrees (a curled print, tags glued on
+    an uneven base): every tag keeps its own pose, so the map follows them (corners within
+    0.05 mm after a rigid fit) and its planarity report says how far from flat they are."""
+    rng = np.random.default_rng(7)
+    centres = ring(RING_IDS)
+    tag_poses = {}
+    for i, (x, y) in centres.items():
+        axis = np.array([*rng.normal(size=2), 0.0])
+        axis *= np.deg2rad(rng.uniform(2.0, 6.0)) / np.linalg.norm(axis)
+        R_i = Rotation.from_rotvec(axis).as_matrix()
+        tag_poses[i] = (R_i, np.array([x, y, rng.uniform(0.0, 4.0)]))
+    truth = {i: aruco.square_points(SIZE) @ R_i.T + t_i for i, (R_i, t_i) in tag_poses.items()}
+    base_tex, base_A = plane_texture(marker_base("DICT_4X4_50", {}, SIZE, 180.0), 8.0)
+    # each tag on its own 28 mm page (neighbours are 31 mm apart: the pages must not overlap)
+    tags = {i: plane_texture(marker_base("DICT_4X4_50", {i: (0.0, 0.0)}, SIZE, 1.4 * SIZE), 8.0)
+            for i in centres}
+    poses = orbit(12, seed=3)
+    images = []
+    noise = np.random.default_rng(0)
+    for R, t in poses:
+        img = render_view(base_tex, base_A, K, R, t, W, H).astype(np.float32)
+        for i, (tex, A) in tags.items():
+            R_i, t_i = tag_poses[i]
+            view = render_view(tex, A, K, R @ R_i, R @ t_i + t, W, H).astype(np.float32)
+            cover = render_view(np.full_like(tex, 255), A, K, R @ R_i, R @ t_i + t, W, H, background=0)
+            a = cover.astype(np.float32) / 255.0
+            img = a * view + (1.0 - a) * img
+        img = cv2.GaussianBlur(img, (0, 0), 0.5) + noise.normal(0, 1.0, img.shape)
+        images.append(np.clip(img, 0, 255).astype(np.uint8))
+    scan, scan_input = make_scan(tmp_path, images)
+    run_markers(scan, scan_input)
+    mp = read_json(scan.marker_map)["markers"]
+    ids = sorted(int(i) for i in mp)
+    est = np.concatenate([np.array(mp[str(i)]["corners_mm"]) for i in ids])
+    ref = np.concatenate([truth[i] for i in ids])
+    R, t = kabsch(est, ref)
+    corner_rms = float(np.sqrt(np.mean(np.sum((est @ R.T + t - ref) ** 2, axis=1))))
+    # the truth's planarity as stage C defines it: corners about the plane of the tag centres
+    c = ref.reshape(-1, 4, 3).mean(axis=1)
+    normal = np.linalg.svd(c - c.mean(axis=0))[2][2]
+    true_planarity = float(np.sqrt(np.mean(((ref - c.mean(axis=0)) @ normal) ** 2)))
+    report = read_json(scan.markers_report)
+    print(f"corners {corner_rms:.3f} mm, planarity {report['planarity_rms_mm']:.3f} mm "
+          f"(truth {true_planarity:.3f} mm)")
+    assert ids == RING_IDS and report["frames_used"] == 12
+    assert corner_rms <= 0.05
+    assert true_planarity > 0.8
+    assert report["planarity_rms_mm"] == pytest.approx(true_planarity, abs=0.05)
+    assert report["frame_rms_px"]["max"] < 1.0
+
+
 def test_stage_undistorts_corners(tmp_path: Path) -> None:
     centres = ring(RING_IDS)
     poses = orbit(8, seed=2)
