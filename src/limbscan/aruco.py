@@ -256,16 +256,18 @@ def refine_corners(gray: np.ndarray, quad: np.ndarray, cells: int, iterations: i
         ts = np.linspace(0.2, 0.8, max(6, int(np.linalg.norm(b - a) / 1.5)))
         pts = a + ts[:, None] * (b - a)
         shift = np.zeros(len(pts))
-        _, seen, _ = _outer_edge_step(img, pts, n, offs, shift, min_contrast)
+        step, seen, _ = _outer_edge_step(img, pts, n, offs, shift, min_contrast)
         if not seen.all():
             # no edge in the window: on blurred markers the detector's quad can sit half a
             # border cell inside the outline; search outward over most of the white margin
             reach = float(np.clip(0.9 * cell_px, half, 8.0))
-            step, _, _ = _outer_edge_step(img, pts, n, np.arange(-half, reach + 1e-9, step_px), shift,
-                                          min_contrast)
-            shift = np.where(seen, 0.0, step)
-        for _ in range(iterations):
+            found, _, _ = _outer_edge_step(img, pts, n, np.arange(-half, reach + 1e-9, step_px), shift,
+                                           min_contrast)
+            shift = np.where(seen, 0.0, found)
             step, _, _ = _outer_edge_step(img, pts, n, offs, shift, min_contrast)
+        for it in range(iterations):
+            if it:  # the first step is the one measured above
+                step, _, _ = _outer_edge_step(img, pts, n, offs, shift, min_contrast)
             shift += np.clip(step, -1.0, 1.0)
         side_level = None
         if common_level:
