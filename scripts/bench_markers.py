@@ -73,6 +73,20 @@ def linear_light_blur(img: np.ndarray, sigma: float) -> np.ndarray:
     return srgb.to_srgb8(cv2.GaussianBlur(srgb.to_linear(img), (0, 0), sigma))
 
 
+def markers_options(pairs: list[str]) -> dict[str, Any]:
+    """``--markers-option KEY=VALUE`` arguments as config values (YAML-typed)."""
+    return {key: yaml.safe_load(value) for key, value in (p.split("=", 1) for p in pairs)}
+
+
+def markdown_table(first: str, results: dict[str, dict[str, Any]], keys: list[str]) -> str:
+    """One row per result (its name in column ``first``), the ``keys`` as columns."""
+    lines = [f"| {first} | " + " | ".join(keys) + " |", "|" + "---|" * (len(keys) + 1)]
+    for name, r in results.items():
+        lines.append(f"| {name} | " + " | ".join(f"{r[k]:.4g}" if isinstance(r[k], float) else str(r[k])
+                                               for k in keys) + " |")
+    return "\n".join(lines) + "\n"
+
+
 def bench_one(folder: Path, every: int, correct_dilation: bool = True, tone: str = "linear",
               linear_blur: float = 0.0, preset: str = "ci",
               dilation_edge: str | None = None, markers_options: dict[str, Any] | None = None,
@@ -183,7 +197,7 @@ def main() -> int:
                     help="a markers: config value over the preset's, e.g. dilation_per_tag=true")
     ap.add_argument("--out", type=Path, default=Path("/tmp/limbscan-bench/markers"))
     args = ap.parse_args()
-    options = {key: yaml.safe_load(value) for key, value in (o.split("=", 1) for o in args.markers_option)}
+    options = markers_options(args.markers_option)
     results: dict[str, Any] = {}
     for ph in args.phantoms:
         folder = args.cache / f"{ph}-{args.preset}-{args.seed}"
@@ -208,12 +222,9 @@ def main() -> int:
     keys = ["frames_used", "marker_frames_used", "tags_mapped", "corner_rms_rigid_mm", "corner_rms_direct_mm",
             "scale_error_percent", "centre_distance_error_percent", "camera_centre_median_mm",
             "rotation_median_deg", "frame_rms_max_px", "stage_seconds"]
-    lines = ["| phantom | " + " | ".join(keys) + " |", "|" + "---|" * (len(keys) + 1)]
-    for ph, r in results.items():
-        lines.append(f"| {ph} | " + " | ".join(f"{r[k]:.4g}" if isinstance(r[k], float) else str(r[k])
-                                             for k in keys) + " |")
-    write_text(args.out / "bench_markers.md", "\n".join(lines) + "\n")
-    print("\n".join(lines))
+    table = markdown_table("phantom", results, keys)
+    write_text(args.out / "bench_markers.md", table)
+    print(table, end="")
     return 0
 
 

@@ -21,8 +21,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
-import yaml
-from bench_markers import bench_one
+from bench_markers import bench_one, markdown_table, markers_options
 
 from limbscan.cli import main as cli_main
 from limbscan.fileio import write_json, write_text
@@ -52,7 +51,7 @@ def main() -> int:
                     help="a markers: config value over the photo preset's, e.g. common_level=true")
     ap.add_argument("--out", type=Path, default=Path("/tmp/limbscan-bench/markers-conditions"))
     args = ap.parse_args()
-    options = {key: yaml.safe_load(value) for key, value in (o.split("=", 1) for o in args.markers_option)}
+    options = markers_options(args.markers_option)
     results: dict[str, Any] = {}
     for k, (name, extra) in enumerate(CONDITIONS.items()):
         if args.conditions and name not in args.conditions:
@@ -78,12 +77,9 @@ def main() -> int:
                 "results": results})
     keys = ["frames_used", "tags_mapped", "corner_rms_rigid_mm", "scale_error_percent", "planarity_rms_mm",
             "frame_rms_max_px", "camera_centre_median_mm", "rotation_median_deg", "stage_seconds"]
-    lines = ["| condition | " + " | ".join(keys) + " |", "|" + "---|" * (len(keys) + 1)]
-    for name, r in results.items():
-        lines.append(f"| {name} | " + " | ".join(f"{r[key]:.4g}" if isinstance(r[key], float) else str(r[key])
-                                               for key in keys) + " |")
-    write_text(args.out / "bench_markers_conditions.md", "\n".join(lines) + "\n")
-    print("\n".join(lines))
+    table = markdown_table("condition", results, keys)
+    write_text(args.out / "bench_markers_conditions.md", table)
+    print(table, end="")
     return 0
 
 
