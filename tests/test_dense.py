@@ -23,7 +23,7 @@ from limbscan.dense.views import View, select_pairs, select_references
 from limbscan.errors import LimbscanError, MissingToolError, StageError
 from limbscan.inputs import inspect_folder
 from limbscan.scanfolder import ScanFolder
-from limbscan.stages.dense import reconstruct_dense
+from limbscan.stages.dense import load_sfm_views, read_sfm_model, reconstruct_dense
 
 
 @pytest.fixture(scope="module")
@@ -295,7 +295,9 @@ def _write_model(model: Path, views: list[View]) -> None:
     model.mkdir(parents=True, exist_ok=True)
     w, h = views[0].size if views else (256, 192)
     K = views[0].K if views else np.array([[265.0, 0, 127.5], [0, 265.0, 95.5], [0, 0, 1]])
-    (model / "cameras.txt").write_text(f"1 PINHOLE {w} {h} {K[0, 0]} {K[1, 1]} {K[0, 2]} {K[1, 2]}\n")
+    # COLMAP's pixel centres are at +0.5: its principal point is OpenCV's + 0.5
+    (model / "cameras.txt").write_text(f"1 PINHOLE {w} {h} {K[0, 0]} {K[1, 1]} {K[0, 2] + 0.5} "
+                                       f"{K[1, 2] + 0.5}\n")
     lines = []
     for i, v in enumerate(views, 1):
         x, y, z, qw = Rotation.from_matrix(v.R).as_quat()
@@ -321,6 +323,20 @@ def _scan_folder(tmp_path: Path, views: list[View], empty_masks: bool = False
         m = np.zeros_like(v.mask) if empty_masks else v.mask
         cv2.imwrite(str(sfm / "masks" / f"{v.name}.png"), m.astype(np.uint8) * 255)
     return folder, scan, build_config("ci")
+
+
+def test_sfm_views_use_opencv_pixel_centres(tmp_path: Path, views: list[View]) -> None:
+    # the COLMAP model's principal point is half a pixel larger than the one the views
+    # (OpenCV, pixel centres at integers) project with; taken as it is, every depth map
+    # was shifted by half a pixel (0.3 mm outward on the tip of a ci scan)
+    _, scan, _ = _scan_folder(tmp_path, views[:3])
+    sfm = scan.final_stage_dir("sfm")
+    loaded = load_sfm_views(read_sfm_model(sfm / "model"), sfm / "model", sfm / "images", sfm / "masks")
+    assert [v.name for v in loaded] == [f"{v.name}.png" for v in views[:3]]
+    for got, want in zip(loaded, views[:3], strict=True):
+        np.testing.assert_allclose(got.K, want.K, atol=1e-9)
+        np.testing.assert_allclose(got.R, want.R, atol=1e-9)
+        np.testing.assert_allclose(got.t, want.t, atol=1e-9)
 
 
 def test_stage_end_to_end(tmp_path: Path, views: list[View], monkeypatch: pytest.MonkeyPatch) -> None:

@@ -84,6 +84,7 @@ def load_sfm_views(rec: pycolmap.Reconstruction, model_dir: Path, images_dir: Pa
         R = np.asarray(pose.rotation.matrix(), dtype=np.float64)
         t = np.asarray(pose.translation, dtype=np.float64)
         K = np.asarray(cam.calibration_matrix(), dtype=np.float64)
+        K[:2, 2] -= 0.5  # COLMAP puts pixel centres at +0.5; View, OpenCV, at integers
         views.append(View(im.name, image, mask > 127, K, R, t))
     return views
 
