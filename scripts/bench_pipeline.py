@@ -8,6 +8,10 @@ thresholds. Rendered scans are cached in ``bench/cache/`` (git-ignored).
 
     .venv/bin/python scripts/bench_pipeline.py --presets ci
     .venv/bin/python scripts/bench_pipeline.py --presets ci video --phantoms tt-conical
+    .venv/bin/python scripts/bench_pipeline.py --presets ci --config overrides.yaml --out /tmp/b
+
+``--config`` lays a YAML file of config overrides over each preset (``limbscan run
+--config``), to measure a setting end to end before it goes into a preset.
 """
 
 from __future__ import annotations
@@ -43,12 +47,15 @@ def _find(d: dict[str, Any], *names: str) -> Any:
     return None
 
 
-def run_one(phantom: str, preset: str, seed: int, out: Path) -> dict[str, Any]:
+def run_one(phantom: str, preset: str, seed: int, out: Path, config: Path | None = None
+            ) -> dict[str, Any]:
     from limbscan.cli import main as cli
 
     scan = out / "cache" / f"{_short(phantom)}-{preset}-{seed}"
     work = out / "work" / f"{_short(phantom)}-{preset}-{seed}"
     row: dict[str, Any] = {"phantom": _short(phantom), "preset": preset, "seed": seed}
+    if config:
+        row["config"] = str(config)
     t0 = time.perf_counter()
     if not (scan / "ground_truth" / "limb.ply").is_file():
         code = cli(["synth", "--phantom", phantom, "--preset", preset, "--seed", str(seed),
@@ -56,7 +63,8 @@ def run_one(phantom: str, preset: str, seed: int, out: Path) -> dict[str, Any]:
         if code != 0:
             return {**row, "status": f"synth failed ({code})"}
     row["render_s"] = round(time.perf_counter() - t0, 1)
-    code = cli(["run", str(scan), "--work", str(work), "--preset", preset])
+    code = cli(["run", str(scan), "--work", str(work), "--preset", preset,
+                *(["--config", str(config)] if config else [])])
     timings = json.loads((work / "report" / "timings.json").read_text()) \
         if (work / "report" / "timings.json").is_file() else {}
     for st in STAGES:
@@ -110,13 +118,15 @@ def main() -> int:
     ap.add_argument("--phantoms", nargs="+", default=PHANTOMS, help="phantoms (default: all)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", type=Path, default=ROOT / "bench")
+    ap.add_argument("--config", type=Path, default=None,
+                    help="YAML config overrides laid over each preset (limbscan run --config)")
     args = ap.parse_args()
     args.out.mkdir(parents=True, exist_ok=True)
     rows = []
     for preset in args.presets:
         for phantom in args.phantoms:
             print(f"== {phantom} / {preset}", file=sys.stderr)
-            rows.append(run_one(phantom, preset, args.seed, args.out))
+            rows.append(run_one(phantom, preset, args.seed, args.out, args.config))
             (args.out / "results.json").write_text(json.dumps(rows, indent=2, default=str))
             (args.out / "results.md").write_text(to_markdown(rows))
     print(to_markdown(rows))

@@ -19,6 +19,7 @@ from dense_scene import ground_truth_mesh, scene_views
 from limbscan.config import PipelineConfig, build_config
 from limbscan.dense import openmvs
 from limbscan.dense.builtin import BuiltinParams, reconstruct
+from limbscan.dense.stereo import refine_ncc
 from limbscan.dense.views import View, select_pairs, select_references
 from limbscan.errors import LimbscanError, MissingToolError, StageError
 from limbscan.inputs import inspect_folder
@@ -213,6 +214,41 @@ def test_limb_roi_from_sparse_points() -> None:
     assert limb_roi(ring.T, p) is not None
     one_side = ring[np.cos(t) > 0.2]  # points on one side only: it would cut the other off
     assert limb_roi(one_side.T, p) is None
+
+
+def test_ncc_refinement_recovers_a_dome_that_matching_flattened() -> None:
+    # a textured dome in disparity (4 px + a 2.5 px bump); the matcher's smoothness has
+    # flattened it to half its height. One parabola step of 1 px only follows the window's
+    # mean and leaves the apex 0.17 px short (too far away: the ci tips came out 0.2-0.3 mm
+    # inside); the 1, 0.5, 0.25 px steps move each window by its own fit and recover it.
+    rng = np.random.default_rng(0)
+    h, w = 160, 220
+    texture = cv2.GaussianBlur(rng.uniform(0, 255, (h, w + 60)).astype(np.float32), (0, 0), 1.2)
+    yy, xx = np.mgrid[0:h, 0:w].astype(np.float32)
+    bump = np.exp(-((xx - 110) ** 2 + (yy - 80) ** 2) / (2 * 25.0 ** 2)).astype(np.float32)
+    dome = 4.0 + 2.5 * bump
+    left = cv2.remap(texture, xx + 20, yy, cv2.INTER_CUBIC)
+    x_src = xx.copy()  # right(u) = left(x) where u = x - d(x)
+    for _ in range(20):
+        x_src = xx + cv2.remap(dome, x_src, yy, cv2.INTER_LINEAR)
+    right = cv2.remap(texture, x_src + 20, yy, cv2.INTER_CUBIC)
+    valid = np.zeros((h, w), bool)
+    valid[10:-10, 10:-10] = True
+    start = (4.0 + 1.25 * bump).astype(np.float32)
+    apex = ((xx - 110) ** 2 + (yy - 80) ** 2 < 15 ** 2) & valid
+
+    def apex_error(steps: tuple[float, ...]) -> tuple[float, float]:
+        out = refine_ncc(left, right, start, valid, 7, 0.5, steps)
+        kept = valid & (out != 0)
+        assert kept.mean() > 0.9 * valid.mean()
+        err = out - dome
+        return float(err[apex & kept].mean()), float(np.sqrt(np.mean(err[kept] ** 2)))
+
+    one_bias, _ = apex_error((1.0,))
+    bias, rms = apex_error((1.0, 0.5, 0.25))
+    assert one_bias < -0.1
+    assert abs(bias) < 0.04
+    assert rms < 0.25
 
 
 def test_ray_normal_cos_of_planes() -> None:
