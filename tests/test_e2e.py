@@ -61,8 +61,8 @@ def test_accuracy_against_ground_truth(run_result: tuple[Path, Path, dict[str, s
           "--no-align", "--roi-height", str(roi["height_mm"]), "--json", str(out)])
     data = json.loads(out.read_text())
     m = data["figures"]
-    # Measured on this scan (2026-12-17, 2 threads): RMSE 0.16 mm, MRE 0.04 mm, VErel 0.23 %,
-    # Hausdorff 1.07 mm (0.97 mm from a 1-thread SfM model: COLMAP's threads change it slightly).
+    # Measured on this scan (2026-12-18, commit 3d42290, 2 threads): RMSE 0.14 mm, MRE -0.05 mm,
+    # VErel -0.15 %, Hausdorff 0.80 mm (COLMAP's thread count changes the SfM model slightly).
     # RMSE is held to about twice that; MRE, VErel and Hausdorff to the clinical thresholds.
     assert m["rmse_mm"] <= 0.35
     assert abs(m["mre_mm"]) <= 0.25

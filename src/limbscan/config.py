@@ -157,9 +157,10 @@ class MarkersConfig:
     common_level: bool = False
     """Locate each marker side's outer edge at one grey level, the median of its profiles'
     mid-levels, instead of each profile at the mean of its own two-sample ends (and, with
-    ``dilation_edge: level``, the inner edges of that side's border at the same level). Off
-    in every preset: on the ``ci`` renders it puts every map's corners within 0.05 mm, but
-    end to end tf-aqua then fails its worst perimeter (see the README, Stage C)."""
+    ``dilation_edge: level``, the inner edges of that side's border at the same level). The
+    ``ci`` preset: on its renders it puts every map's corners within 0.05 mm (see the
+    README, Stage C); on the ``photo`` and ``video`` presets' 'level' inner edges it is
+    mixed, so they keep it off."""
     warn_side_spread_percent: float = 0.2
     """Warn (log and ``report.json`` ``warnings``) when the tags' freely re-triangulated
     sides spread by more than this (%): corners that disagree this much (blurred, small or
