@@ -68,6 +68,14 @@ def colmap_params(cam: CameraIntrinsics) -> list[float]:
     return [cam.fx, cam.fy, cam.cx + 0.5, cam.cy + 0.5]
 
 
+def opencv_calibration(cam: pycolmap.Camera) -> np.ndarray:
+    """The calibration matrix of a COLMAP camera in OpenCV's pixel convention (pixel
+    centres at integers): the inverse of :func:`colmap_params`."""
+    K = np.asarray(cam.calibration_matrix(), dtype=np.float64)
+    K[:2, 2] -= 0.5
+    return K
+
+
 # --------------------------------------------------------------------------- logging
 
 

@@ -159,11 +159,10 @@ def refine_ncc(left: NDArray[np.float32], right: NDArray[np.float32], disp: NDAr
         delta = np.zeros_like(d)
         np.divide(0.5 * (s_m - s_p), denom, out=delta, where=ok)
         d = np.where(ok, d + step * np.clip(delta, -1.0, 1.0), d).astype(np.float32)
-    out = d.copy()
     if first is not None:  # weak correlation: drop the pixel
-        out[valid & (first < min_ncc)] = 0.0
-    out[~valid] = 0.0
-    return out
+        d[valid & (first < min_ncc)] = 0.0
+    d[~valid] = 0.0
+    return d
 
 
 def drop_depth_edges(depth: NDArray[np.float32], radius: int, jump_mm: float) -> None:

@@ -56,7 +56,9 @@ def read_sfm_model(model_dir: Path) -> pycolmap.Reconstruction:
 def load_sfm_views(rec: pycolmap.Reconstruction, model_dir: Path, images_dir: Path,
                    masks_dir: Path) -> list[View]:
     """The registered images of the COLMAP model ``rec`` (read from ``model_dir``) as
-    :class:`View` objects (PINHOLE cameras)."""
+    :class:`View` objects (PINHOLE cameras, OpenCV's pixel convention)."""
+    from limbscan.colmap_sfm import opencv_calibration  # imports pycolmap
+
     images = sorted(rec.images.values(), key=lambda im: im.name)
     images = [im for im in images if im.has_pose]
     if not images:
@@ -83,9 +85,7 @@ def load_sfm_views(rec: pycolmap.Reconstruction, model_dir: Path, images_dir: Pa
         pose = im.cam_from_world()
         R = np.asarray(pose.rotation.matrix(), dtype=np.float64)
         t = np.asarray(pose.translation, dtype=np.float64)
-        K = np.asarray(cam.calibration_matrix(), dtype=np.float64)
-        K[:2, 2] -= 0.5  # COLMAP puts pixel centres at +0.5; View, OpenCV, at integers
-        views.append(View(im.name, image, mask > 127, K, R, t))
+        views.append(View(im.name, image, mask > 127, opencv_calibration(cam), R, t))
     return views
 
 
