@@ -47,6 +47,10 @@ from limbscan.inputs import ScanInput, inspect_folder
 from limbscan.runner import STAGES, Stage, run_pipeline
 from limbscan.scanfolder import ScanFolder
 
+# the targets for stage C on the ci scans
+TARGETS = {"corner_rms_rigid_mm": 0.05, "camera_centre_median_mm": 0.5, "scale_error_percent": 0.05,
+           "rotation_median_deg": 0.1}
+
 
 def decoded_frames(video: Path, indices: set[int]) -> dict[int, np.ndarray]:
     out = {}
@@ -210,15 +214,13 @@ def main() -> int:
         results[ph] = bench_one(folder, args.every, args.correct_dilation, args.tone,
                                 args.linear_blur, args.preset, args.dilation_edge, options)
         print(ph, json.dumps(results[ph], indent=1))
-    targets = {"corner_rms_rigid_mm": 0.05, "camera_centre_median_mm": 0.5, "scale_error_percent": 0.05,
-               "rotation_median_deg": 0.1}
     write_json(args.out / "bench_markers.json", {"preset": args.preset, "seed": args.seed,
                                                  "correct_dilation": args.correct_dilation,
                                                  "image_tone": args.tone,
                                                  "dilation_edge": args.dilation_edge or "preset",
                                                  "linear_blur_px": args.linear_blur,
                                                  "markers_options": options,
-                                                 "every": args.every, "targets": targets, "results": results})
+                                                 "every": args.every, "targets": TARGETS, "results": results})
     keys = ["frames_used", "marker_frames_used", "tags_mapped", "corner_rms_rigid_mm", "corner_rms_direct_mm",
             "scale_error_percent", "centre_distance_error_percent", "camera_centre_median_mm",
             "rotation_median_deg", "frame_rms_max_px", "stage_seconds"]

@@ -21,7 +21,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from bench_markers import bench_one, markdown_table, markers_options
+from bench_markers import TARGETS, bench_one, markdown_table, markers_options
 
 from limbscan.cli import main as cli_main
 from limbscan.fileio import write_json, write_text
@@ -72,8 +72,7 @@ def main() -> int:
                {"phantom": args.phantom, "size": args.size, "shots": args.shots, "seed": args.seed,
                 "markers_options": options,
                 "requirements": {"frame_rms_max_px": 1.0},
-                "targets_ci": {"corner_rms_rigid_mm": 0.05, "scale_error_percent": 0.05,
-                               "camera_centre_median_mm": 0.5, "rotation_median_deg": 0.1},
+                "targets_ci": TARGETS,
                 "results": results})
     keys = ["frames_used", "tags_mapped", "corner_rms_rigid_mm", "scale_error_percent", "planarity_rms_mm",
             "frame_rms_max_px", "camera_centre_median_mm", "rotation_median_deg", "stage_seconds"]
