@@ -12,13 +12,11 @@ RUN apt-get update \
 WORKDIR /opt/limbscan
 COPY pyproject.toml README.md ./
 COPY src ./src
-COPY configs ./configs
 COPY scripts ./scripts
 RUN python -m pip install --no-cache-dir ".[batch]" \
  && if [ -x scripts/fetch_models.sh ]; then LIMBSCAN_MODELS=/opt/limbscan/models scripts/fetch_models.sh; fi
 
-ENV LIMBSCAN_CONFIG_DIR=/opt/limbscan/configs \
-    LIMBSCAN_MODELS=/opt/limbscan/models \
+ENV LIMBSCAN_MODELS=/opt/limbscan/models \
     OMP_WAIT_POLICY=PASSIVE
 ENTRYPOINT ["limbscan"]
 CMD ["--help"]

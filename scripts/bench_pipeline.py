@@ -23,7 +23,8 @@ import time
 from pathlib import Path
 from typing import Any
 
-import yaml
+from limbscan.fileio import read_json_dict, write_json
+from limbscan.logs import setup_console
 
 ROOT = Path(__file__).resolve().parents[1]
 REAL_LIMB = ROOT.parent / "shared" / "data" / "limbs" / "tt_scan_ampscan.stl"
@@ -49,7 +50,11 @@ def _find(d: dict[str, Any], *names: str) -> Any:
 
 def run_one(phantom: str, preset: str, seed: int, out: Path, config: Path | None = None
             ) -> dict[str, Any]:
-    from limbscan.cli import main as cli
+    from limbscan.errors import LimbscanError
+    from limbscan.inputs import InputFolder
+    from limbscan.pipeline import compare_with_truth, run_scan
+    from limbscan.scanfolder import ScanFolder
+    from limbscan.synth import synthesize
 
     scan = out / "cache" / f"{_short(phantom)}-{preset}-{seed}"
     work = out / "work" / f"{_short(phantom)}-{preset}-{seed}"
@@ -57,35 +62,30 @@ def run_one(phantom: str, preset: str, seed: int, out: Path, config: Path | None
     if config:
         row["config"] = str(config)
     t0 = time.perf_counter()
-    if not (scan / "ground_truth" / "limb.ply").is_file():
-        code = cli(["synth", "--phantom", phantom, "--preset", preset, "--seed", str(seed),
-                    "--out", str(scan)])
-        if code != 0:
-            return {**row, "status": f"synth failed ({code})"}
+    if not InputFolder(scan).has_ground_truth():
+        try:
+            synthesize(phantom, scan, preset=preset, seed=seed)
+        except LimbscanError as exc:
+            return {**row, "status": f"synth failed ({exc.one_line()})"}
     row["render_s"] = round(time.perf_counter() - t0, 1)
-    code = cli(["run", str(scan), "--work", str(work), "--preset", preset,
-                *(["--config", str(config)] if config else [])])
-    timings = json.loads((work / "report" / "timings.json").read_text()) \
-        if (work / "report" / "timings.json").is_file() else {}
+    error = None
+    try:
+        result = run_scan(scan, work, preset, config)
+    except LimbscanError as exc:
+        error = exc
+    timings = read_json_dict(ScanFolder(scan, work).timings_file) or {}
     for st in STAGES:
         row[f"{st}_s"] = timings.get("stages", {}).get(st, {}).get("seconds")
     row["total_s"] = timings.get("total_seconds")
     row["peak_mb"] = timings.get("peak_mb")
-    if code != 0:
-        return {**row, "status": f"run failed ({code})"}
-    cmp_json = work / "compare.json"
-    roi = yaml.safe_load((scan / "scan.yaml").read_text()).get("roi") or {}
-    flags = {"length_mm": "--roi-length", "height_mm": "--roi-height", "landmark_mm": "--landmark"}
-    roi_args: list[str] = []
-    for key, flag in flags.items():
-        if roi.get(key) is not None:
-            value = roi[key]
-            roi_args = [flag, *([str(v) for v in value] if isinstance(value, list) else [str(value)])]
-    cli(["compare", str(work / "result" / "limb.ply"), str(scan / "ground_truth" / "limb.ply"),
-         "--no-align", *roi_args, "--json", str(cmp_json)])
-    if not cmp_json.is_file():
-        return {**row, "status": "compare failed"}
-    data = json.loads(cmp_json.read_text())
+    if error is not None:
+        return {**row, "status": f"run failed ({error.exit_code}: {error.one_line()})"}
+    try:
+        comp = compare_with_truth(result)
+    except LimbscanError as exc:
+        return {**row, "status": f"compare failed ({exc.one_line()})"}
+    data = comp.to_json()
+    write_json(work / "compare.json", data)
     row["compare"] = data
     row["mre_mm"] = _find(data, "mre_mm", "mre")
     row["rmse_mm"] = _find(data, "rmse_mm", "rmse")
@@ -121,6 +121,7 @@ def main() -> int:
     ap.add_argument("--config", type=Path, default=None,
                     help="YAML config overrides laid over each preset (limbscan run --config)")
     args = ap.parse_args()
+    setup_console()
     args.out.mkdir(parents=True, exist_ok=True)
     rows = []
     for preset in args.presets:

@@ -20,14 +20,13 @@ def synth_scan(tmp_path_factory: pytest.TempPathFactory) -> Callable[..., Path]:
     cache = Path(cache_env) if cache_env else tmp_path_factory.mktemp("synth-cache")
 
     def make(phantom: str = "tt-conical", preset: str = "ci", seed: int = 0) -> Path:
-        from limbscan.cli import main
+        from limbscan.inputs import InputFolder
+        from limbscan.synth import synthesize
 
         name = phantom.replace(":", "_").replace("/", "_")
         out = cache / f"{name}-{preset}-{seed}"
-        if not (out / "ground_truth" / "limb.ply").is_file():
-            code = main(["synth", "--phantom", phantom, "--preset", preset, "--seed", str(seed),
-                         "--out", str(out)])
-            assert code == 0, f"limbscan synth {phantom} {preset} failed with {code}"
+        if not InputFolder(out).has_ground_truth():
+            synthesize(phantom, out, preset=preset, seed=seed)
         return out
 
     return make

@@ -20,6 +20,7 @@ from typing import Any
 
 from limbscan.errors import InputError, LimbscanError
 from limbscan.fileio import atomic_path, read_json
+from limbscan.inputs import InputFolder
 
 log = logging.getLogger(__name__)
 
@@ -74,8 +75,9 @@ def discover_scans(source: Path) -> list[Path]:
     if not source.exists():
         raise InputError(f"{source} does not exist", "give a folder of scan folders or a list file")
     if source.is_dir():
-        found = sorted({p.parent.resolve() for p in source.rglob("camera.yaml")
-                        if ".limbscan" not in str(p.parent) and "ground_truth" not in p.parts})
+        found = sorted({p.parent.resolve() for p in source.rglob(InputFolder.CAMERA)
+                        if ".limbscan" not in str(p.parent)
+                        and InputFolder.GROUND_TRUTH not in p.parts})
         if not found:
             raise InputError(f"no scan folders (with camera.yaml) under {source}",
                              "point at the folder that holds the scan folders")
@@ -110,34 +112,24 @@ def process_scan(job: ScanJob) -> ScanResult:
     """Run the pipeline on one scan; never raises for a scan's own failure."""
     os.environ["OMP_NUM_THREADS"] = str(job.threads)
     os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
-    from limbscan.commands.run import prepare
-    from limbscan.runner import run_pipeline
-    from limbscan.scanfolder import ScanFolder
+    from limbscan.pipeline import run_scan
 
     folder = Path(job.folder)
     result = ScanResult(scan=folder.name, folder=str(folder), work=job.work, status="failed")
     start = time.perf_counter()
     try:
-        scan_input, config, _ = prepare(folder, job.preset,
-                                        Path(job.config_file) if job.config_file else None)
-        result.limb_model = scan_input.info.limb_model or scan_input.info.subject
-        result.modality = scan_input.info.modality or scan_input.kind
-        result.repeat = scan_input.info.repeat
-        scan = ScanFolder(folder, Path(job.work))
-        from limbscan.logs import add_file_log, remove_file_log
-
-        scan.create()
-        add_file_log(scan.log_file)
-        try:
-            outcomes = run_pipeline(scan, config, scan_input, from_stage=job.from_stage,
-                                    to_stage=job.to_stage, force=job.force)
-        finally:
-            remove_file_log()
-        result.stages = {o.name: o.status for o in outcomes}
-        result.status = "up to date" if all(o.status == "skipped" for o in outcomes) else "ok"
+        run = run_scan(folder, job.work, job.preset, job.config_file, from_=job.from_stage,
+                       to=job.to_stage, force=job.force)
+        info = run.scan_input.info
+        result.limb_model = info.limb_model or info.subject
+        result.modality = info.modality or run.scan_input.kind
+        result.repeat = info.repeat
+        result.stages = {o.name: o.status for o in run.outcomes}
+        result.status = "up to date" if run.up_to_date else "ok"
+        scan = run.folder
         meas = scan.result_file("measurements.json")
-        if meas.is_file():
-            data = read_json(meas)
+        data = run.measurements
+        if data is not None:
             result.volume_ml = data.get("volume_ml")
             result.roi_length_mm = data.get("roi_length_mm")
             result.measurements = str(meas)
@@ -146,10 +138,22 @@ def process_scan(job: ScanJob) -> ScanResult:
             result.mesh = str(mesh)
     except LimbscanError as exc:
         result.error = exc.one_line()
+        _describe_failed(result, folder)
     except Exception as exc:  # a bug in one scan must not stop the batch
         result.error = f"internal error: {type(exc).__name__}: {exc}"
     result.seconds = round(time.perf_counter() - start, 2)
     return result
+
+
+def _describe_failed(result: ScanResult, folder: Path) -> None:
+    """A failed scan's row keeps its study columns where its scan.yaml can be read."""
+    try:
+        info = InputFolder(folder).load_scan_info()
+    except LimbscanError:
+        return
+    result.limb_model = info.limb_model or info.subject
+    result.modality = info.modality
+    result.repeat = info.repeat
 
 
 def _pool_init() -> None:

@@ -1,7 +1,7 @@
 """Typed configuration: one frozen dataclass per stage inside one pipeline config.
 
-Defaults live here, in code. Presets in ``configs/*.yaml`` (shipped inside the
-package as ``limbscan/presets``) are overlays; a scan's ``scan.yaml`` ``config:``
+Defaults live here, in code. Presets (``limbscan/presets/*.yaml``, shipped inside
+the package) are overlays; a scan's ``scan.yaml`` ``config:``
 section and ``--config FILE`` are laid over them in that order. Every overlay is
 checked strictly: an unknown key or a value of the wrong type is a
 :class:`~limbscan.errors.ConfigError` naming the key and the file.
@@ -10,13 +10,14 @@ checked strictly: an unknown key or a value of the wrong type is a
 from __future__ import annotations
 
 import dataclasses
+import math
 import os
 import types
 import typing
 from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
-from typing import Any, Literal, TypeVar, get_args, get_origin
+from typing import Any, ClassVar, Literal, TypeVar, get_args, get_origin
 
 import yaml
 
@@ -27,9 +28,48 @@ T = TypeVar("T")
 PRESETS = ("video", "photo", "fullframe", "fast", "ci")
 
 
+Ranges = dict[str, tuple[float, float]]
+
+
+class RangeError(ConfigError):
+    """A value outside its range; :func:`overlay` adds the key's full name and the file."""
+
+    def __init__(self, key: str, reason: str) -> None:
+        super().__init__(f"'{key}' {reason}")
+        self.key = key
+        self.reason = reason
+
+
+class Checked:
+    """Checks a frozen dataclass's values when it is built (also by ``dataclasses.replace``):
+    every float finite, every value named in ``RANGES`` within its closed interval (None,
+    where a field allows it, is not checked)."""
+
+    RANGES: ClassVar[Ranges] = {}
+
+    def __post_init__(self) -> None:
+        for f in dataclasses.fields(self):  # type: ignore[arg-type]
+            value = getattr(self, f.name)
+            if isinstance(value, float) and not math.isfinite(value):
+                raise RangeError(f.name, f"must be a finite number, got {value}")
+            bounds = self.RANGES.get(f.name)
+            if bounds is None or value is None:
+                continue
+            lo, hi = bounds
+            for v in (value if isinstance(value, tuple) else (value,)):
+                if not lo <= v <= hi:
+                    raise RangeError(f.name, f"must be between {lo:g} and {hi:g}, got {v!r}")
+
+
 @dataclass(frozen=True)
-class FramesConfig:
+class FramesConfig(Checked):
     """Stage A: frame extraction and sharpness-based selection."""
+
+    RANGES: ClassVar[Ranges] = {
+        "target_frames": (1, 100000), "min_frames": (1, 100000), "window_s": (0.01, 600),
+        "window_quantile": (0, 1), "window_min_ratio": (0, 1), "min_spacing": (0, 1),
+        "score_width": (16, 8192), "max_side": (0, 16384), "still_blur_ratio": (0, 1),
+        "marker_frames": (0, 100000)}
 
     target_frames: int = 150
     """Number of frames to keep from a video (well spread over time)."""
@@ -60,8 +100,14 @@ class FramesConfig:
 
 
 @dataclass(frozen=True)
-class MasksConfig:
+class MasksConfig(Checked):
     """Stage B: foreground masks (limb and marker base)."""
+
+    RANGES: ClassVar[Ranges] = {
+        "input_size": (32, 2048), "threshold": (0, 1), "max_height_mm": (1, 5000),
+        "footprint_margin": (0, 10), "grabcut_size": (32, 8192), "grabcut_iterations": (1, 100),
+        "base_thickness_mm": (0, 200), "hull_votes": (0, 1000), "hull_min_fraction": (0, 1),
+        "hull_voxel_mm": (0.5, 100), "min_markers_for_bounds": (0, 1000), "outlier_ratio": (0, 100)}
 
     backend: Literal["onnx", "grabcut"] = "onnx"
     """Segmentation backend: an ONNX salient-object model, or GrabCut with no weights."""
@@ -115,8 +161,15 @@ class MasksConfig:
 
 
 @dataclass(frozen=True)
-class MarkersConfig:
+class MarkersConfig(Checked):
     """Stage C: ArUco marker map and camera poses."""
+
+    RANGES: ClassVar[Ranges] = {
+        "min_frames": (1, 100000), "min_tags_per_frame": (1, 1000), "loss_scale_px": (0.01, 100),
+        "max_frame_rms_px": (0.01, 1000), "max_observation_rms_px": (0.01, 1000),
+        "min_marker_px": (1, 10000), "min_tag_frames": (1, 100000),
+        "warn_side_spread_percent": (0, 100), "warn_frame_rms_px": (0, 1000),
+        "unmeasured_dilation_sigma_factor": (1, 1e6)}
 
     min_frames: int = 5
     """Markers must be seen in at least this many frames."""
@@ -180,8 +233,19 @@ class MarkersConfig:
 
 
 @dataclass(frozen=True)
-class SfmConfig:
+class SfmConfig(Checked):
     """Stage D: Structure-from-Motion with pycolmap."""
+
+    RANGES: ClassVar[Ranges] = {
+        "max_image_size": (64, 16384), "max_num_features": (64, 10**6),
+        "sift_peak_threshold": (1e-6, 1), "sift_first_octave": (-1, 8),
+        "blank_background_px": (-1, 10000), "sift_clahe": (0, 100), "pose_neighbours": (1, 100000),
+        "corner_rounds": (1, 100), "min_registered_fraction": (0.01, 1),
+        "max_alignment_residual_mm": (0.001, 10000), "max_camera_residual_mm": (0.001, 10000),
+        "pose_check_px": (0, 1000), "max_pair_angle_deg": (1, 180), "corner_max_weight": (1, 10**6),
+        "anchor_min_tags": (0, 1000), "anchor_max_rms_px": (0, 1000),
+        "anchor_max_disagreement_mm": (0, 10000), "anchor_max_reprojection_px": (0, 1000),
+        "keypoint_patch_half_mm": (0.1, 100), "seed": (0, 2**31 - 1)}
 
     max_image_size: int = 1600
     """SIFT extraction image size (longer side, px)."""
@@ -256,7 +320,7 @@ class SfmConfig:
     """After alignment, re-measure every track's keypoints against its most frontal view
     by patch alignment (ECC) through the local surface (a quadric fitted to the
     neighbouring points), then re-triangulate, before the ``refine`` adjustment (see
-    :mod:`limbscan.keypoint_refinement`; ci tt-cylindrical limb points 0.26 -> 0.17 mm
+    :mod:`limbscan.sfm.keypoints`; ci tt-cylindrical limb points 0.26 -> 0.17 mm
     from the surface)."""
     keypoint_patch_half_mm: float = 3.5
     """Half size of the aligned patches on the surface (mm)."""
@@ -267,8 +331,15 @@ class SfmConfig:
 
 
 @dataclass(frozen=True)
-class DenseConfig:
+class DenseConfig(Checked):
     """Stage E: dense reconstruction."""
+
+    RANGES: ClassVar[Ranges] = {
+        "max_image_size": (64, 16384), "num_views": (2, 100000), "voxel_mm": (0.2, 20),
+        "pairs_per_view": (1, 100), "pair_angle_max_deg": (1, 90), "carve_views": (0, 100000),
+        "carve_votes": (1, 1000), "silhouette_margin_px": (0, 1000), "band_mm": (0.5, 1000),
+        "z_min_mm": (-1000, 1000), "openmvs_resolution_level": (0, 8),
+        "openmvs_max_resolution": (64, 65536)}
 
     backend: Literal["auto", "builtin", "openmvs"] = "auto"
     """Dense backend; auto picks OpenMVS when its binaries are on PATH."""
@@ -301,8 +372,13 @@ class DenseConfig:
 
 
 @dataclass(frozen=True)
-class SmoothConfig:
+class SmoothConfig(Checked):
     """Stage F: clean-up and surface-preserving smoothing."""
+
+    RANGES: ClassVar[Ranges] = {
+        "iterations": (0, 10000), "angle_deg": (1, 180), "min_component_fraction": (0, 1),
+        "max_hole_edges": (0, 10**7), "base_margin_mm": (0, 1000), "refine_edge_mm": (0.01, 1000),
+        "restore_radius_mm": (0.01, 1000)}
 
     iterations: int = 20
     """Iterations of surface-preserving Laplacian smoothing (paper: 20)."""
@@ -328,8 +404,10 @@ class SmoothConfig:
 
 
 @dataclass(frozen=True)
-class MeasureConfig:
+class MeasureConfig(Checked):
     """Stage measure: ROI, volume, perimeters."""
+
+    RANGES: ClassVar[Ranges] = {"n_slices": (1, 1000)}
 
     n_slices: int = 10
     """Axial slices at the centres of equal intervals of the ROI."""
@@ -338,10 +416,12 @@ class MeasureConfig:
 
 
 @dataclass(frozen=True)
-class RuntimeConfig:
+class RuntimeConfig(Checked):
     """Execution settings (not part of stage hashes). The thread count can change a result
     slightly: COLMAP's multi-threaded matching and bundle adjustment sum in another order
     (tt-conical ci: final Hausdorff 1.06 mm from a 2-thread SfM model, 0.97 mm from 1)."""
+
+    RANGES: ClassVar[Ranges] = {"threads": (0, 1024)}
 
     threads: int = 0
     """Threads for COLMAP, ffmpeg, ONNX Runtime and OpenMP work; 0: one per CPU core
@@ -424,6 +504,8 @@ def _coerce(value: Any, tp: Any, key: str, source: str) -> Any:
     if tp is float:
         if isinstance(value, bool) or not isinstance(value, int | float):
             raise ConfigError(f"{source}: '{key}' must be a number, got {value!r}")
+        if not math.isfinite(value):
+            raise ConfigError(f"{source}: '{key}' must be a finite number, got {value!r}")
         return float(value)
     if tp is str:
         if not isinstance(value, str):
@@ -453,7 +535,11 @@ def overlay(base: T, data: dict[str, Any], source: str, prefix: str = "") -> T:
             changes[key] = overlay(current, value, source, prefix=f"{full}.")
         else:
             changes[key] = _coerce(value, tp, full, source)
-    return dataclasses.replace(base, **changes)  # type: ignore[type-var]
+    try:
+        return dataclasses.replace(base, **changes)  # type: ignore[type-var]
+    except RangeError as exc:
+        raise ConfigError(f"{source}: '{prefix}{exc.key}' {exc.reason}",
+                          f"give '{prefix}{exc.key}' a value in that range") from exc
 
 
 def from_dict(cls: type[T], data: dict[str, Any] | None, source: str) -> T:
@@ -479,14 +565,11 @@ def load_yaml(path: Path) -> dict[str, Any]:
 
 
 def preset_dir() -> Path:
-    """Folder of the preset YAMLs: ``$LIMBSCAN_CONFIG_DIR``, the checkout's ``configs/``,
-    or the copy shipped inside the package."""
+    """Folder of the preset YAMLs: the ``presets/`` shipped inside the package (a wheel
+    installed anywhere has them), or ``$LIMBSCAN_CONFIG_DIR`` to try edited presets."""
     env = os.environ.get("LIMBSCAN_CONFIG_DIR")
     if env:
         return Path(env)
-    checkout = Path(__file__).resolve().parents[2] / "configs"
-    if (checkout / "video.yaml").is_file():
-        return checkout
     return Path(str(resources.files("limbscan") / "presets"))
 
 

@@ -10,19 +10,21 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any, ClassVar, Literal
 
 import numpy as np
+import yaml
 
-from limbscan.config import from_dict, load_yaml
+from limbscan.config import Checked, Ranges, from_dict, load_yaml
 from limbscan.errors import ConfigError, InputError
+from limbscan.fileio import read_json, write_text
 
 VIDEO_SUFFIXES = (".mp4", ".mov", ".mkv", ".avi", ".m4v")
 STILL_SUFFIXES = (".jpg", ".jpeg", ".png")
 
 
 @dataclass(frozen=True)
-class CameraIntrinsics:
+class CameraIntrinsics(Checked):
     """Pinhole intrinsics in OpenCV's convention (pixel centres at integers)."""
 
     model: Literal["PINHOLE", "OPENCV"] = "PINHOLE"
@@ -69,8 +71,10 @@ class CameraIntrinsics:
 
 
 @dataclass(frozen=True)
-class MarkerSpec:
+class MarkerSpec(Checked):
     """The printed ArUco markers on the base."""
+
+    RANGES: ClassVar[Ranges] = {"size_mm": (1, 500)}
 
     dictionary: str = "DICT_4X4_50"
     """OpenCV predefined dictionary name."""
@@ -79,7 +83,7 @@ class MarkerSpec:
 
 
 @dataclass(frozen=True)
-class RoiSpec:
+class RoiSpec(Checked):
     """Clinical region of interest, measured from the distal end along the limb axis.
 
     At most one of the three may be given; with none, the whole limb above the
@@ -103,8 +107,10 @@ class RoiSpec:
 
 
 @dataclass(frozen=True)
-class ScanInfo:
+class ScanInfo(Checked):
     """Contents of an optional ``scan.yaml``."""
+
+    RANGES: ClassVar[Ranges] = {"repeat": (0, 10**6)}
 
     markers: MarkerSpec = field(default_factory=MarkerSpec)
     limb: Literal["TT", "TF", "unknown"] = "unknown"
@@ -168,22 +174,119 @@ def load_scan_info(path: Path | None) -> ScanInfo:
     return info
 
 
-def _media_files(folder: Path) -> tuple[list[Path], list[Path]]:
-    videos: list[Path] = []
-    stills: list[Path] = []
-    candidates = list(folder.iterdir())
-    photos = folder / "photos"
-    if photos.is_dir():
-        candidates += list(photos.iterdir())
-    for p in sorted(candidates):
-        if not p.is_file() or p.name.startswith("."):
-            continue
-        suffix = p.suffix.lower()
-        if suffix in VIDEO_SUFFIXES:
-            videos.append(p)
-        elif suffix in STILL_SUFFIXES:
-            stills.append(p)
-    return videos, stills
+class InputFolder:
+    """A scan folder, the pipeline's read-only input: the one object that knows its file names.
+
+    ``camera.yaml`` (intrinsics), optional ``scan.yaml`` (markers, limb, ROI, config), the
+    media (one video, or stills at the top level or in ``photos/``) and, for synthetic
+    scans, ``ground_truth/`` (``limb.ply``, ``cameras.json``, ``markers.json``,
+    ``synth.json``, ``masks/<kind>/``). Only writers of scan folders (``limbscan synth``,
+    ``limbscan calibrate``) call the ``save_`` methods."""
+
+    CAMERA = "camera.yaml"
+    SCAN = "scan.yaml"
+    PHOTOS = "photos"
+    GROUND_TRUTH = "ground_truth"
+
+    def __init__(self, folder: str | Path) -> None:
+        self.folder = Path(folder)
+
+    # ------------------------------------------------------------------ inputs
+    @property
+    def camera_yaml(self) -> Path:
+        return self.folder / self.CAMERA
+
+    @property
+    def scan_yaml(self) -> Path:
+        return self.folder / self.SCAN
+
+    @property
+    def photos_dir(self) -> Path:
+        return self.folder / self.PHOTOS
+
+    def load_camera(self) -> CameraIntrinsics:
+        return load_camera(self.camera_yaml)
+
+    def save_camera(self, camera: CameraIntrinsics) -> None:
+        write_text(self.camera_yaml, yaml.safe_dump(camera.to_yaml_dict(), sort_keys=False))
+
+    def load_scan_info(self) -> ScanInfo:
+        """``scan.yaml``, or the defaults when the folder has none."""
+        return load_scan_info(self.scan_yaml if self.scan_yaml.is_file() else None)
+
+    def load_scan_yaml(self) -> dict[str, Any]:
+        """``scan.yaml`` as a plain mapping (empty when there is none)."""
+        return load_yaml(self.scan_yaml) if self.scan_yaml.is_file() else {}
+
+    def save_scan_yaml(self, text: str) -> None:
+        write_text(self.scan_yaml, text)
+
+    def media_files(self) -> tuple[list[Path], list[Path]]:
+        """(videos, stills) found at the top level and in ``photos/``, sorted."""
+        videos: list[Path] = []
+        stills: list[Path] = []
+        candidates = list(self.folder.iterdir())
+        if self.photos_dir.is_dir():
+            candidates += list(self.photos_dir.iterdir())
+        for p in sorted(candidates):
+            if not p.is_file() or p.name.startswith("."):
+                continue
+            suffix = p.suffix.lower()
+            if suffix in VIDEO_SUFFIXES:
+                videos.append(p)
+            elif suffix in STILL_SUFFIXES:
+                stills.append(p)
+        return videos, stills
+
+    def inspect(self, allow_mixed: bool = False) -> ScanInput:
+        """Check the folder against the input contract and describe it."""
+        return inspect_folder(self.folder, allow_mixed)
+
+    # ------------------------------------------------------------------ ground truth
+    @property
+    def ground_truth_dir(self) -> Path:
+        return self.folder / self.GROUND_TRUTH
+
+    @property
+    def truth_mesh(self) -> Path:
+        """The true limb surface (PLY, mm, marker frame)."""
+        return self.ground_truth_dir / "limb.ply"
+
+    @property
+    def truth_cameras(self) -> Path:
+        return self.ground_truth_dir / "cameras.json"
+
+    @property
+    def truth_markers(self) -> Path:
+        return self.ground_truth_dir / "markers.json"
+
+    @property
+    def truth_phantom(self) -> Path:
+        """Facts of the rendered phantom (analytic volume, ROI height, ...)."""
+        return self.ground_truth_dir / "phantom.json"
+
+    @property
+    def truth_synth(self) -> Path:
+        """The renderer's configuration of a synthetic scan."""
+        return self.ground_truth_dir / "synth.json"
+
+    def truth_masks_dir(self, kind: str = "object") -> Path:
+        return self.ground_truth_dir / "masks" / kind
+
+    def has_ground_truth(self) -> bool:
+        return self.truth_mesh.is_file()
+
+    def load_truth_cameras(self) -> dict[str, Any]:
+        data: dict[str, Any] = read_json(self.truth_cameras)
+        return data
+
+    def load_truth_markers(self) -> dict[str, Any]:
+        data: dict[str, Any] = read_json(self.truth_markers)
+        return data
+
+    def load_truth_synth(self) -> dict[str, Any]:
+        data: dict[str, Any] = read_json(self.truth_synth)
+        return data
 
 
 def inspect_folder(folder: Path, allow_mixed: bool = False) -> ScanInput:
@@ -195,7 +298,8 @@ def inspect_folder(folder: Path, allow_mixed: bool = False) -> ScanInput:
     if not folder.is_dir():
         raise InputError(f"{folder} is not a folder",
                          "give the folder that holds the video or photos, not a file")
-    videos, stills = _media_files(folder)
+    inp = InputFolder(folder)
+    videos, stills = inp.media_files()
     if not videos and not stills:
         raise InputError(
             f"{folder} holds no video ({'/'.join(s[1:] for s in VIDEO_SUFFIXES)}) and no photos "
@@ -210,13 +314,13 @@ def inspect_folder(folder: Path, allow_mixed: bool = False) -> ScanInput:
         raise InputError(f"{folder} holds {len(videos)} videos "
                          f"({', '.join(v.name for v in videos[:3])})",
                          "keep one video per scan folder (or set frames.allow_mixed: true)")
-    camera_yaml = folder / "camera.yaml"
+    camera_yaml = inp.camera_yaml
     if not camera_yaml.is_file():
         raise InputError(f"{camera_yaml} is missing",
                          "write the intrinsics (model, width, height, fx, fy, cx, cy) to "
                          "camera.yaml, e.g. with 'limbscan calibrate'")
     camera = load_camera(camera_yaml)
-    scan_yaml = folder / "scan.yaml"
+    scan_yaml = inp.scan_yaml
     info = load_scan_info(scan_yaml if scan_yaml.is_file() else None)
     kind: Literal["video", "stills"] = "video" if videos else "stills"
     media = tuple(videos + stills) if allow_mixed else tuple(videos or stills)

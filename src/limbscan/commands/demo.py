@@ -6,14 +6,9 @@ This is the README's main job on a fresh machine: it needs no data of yours.
 from __future__ import annotations
 
 import argparse
-import json
 import logging
 import tempfile
 from pathlib import Path
-
-import yaml
-
-from limbscan.errors import LimbscanError, StageError
 
 log = logging.getLogger(__name__)
 
@@ -35,37 +30,30 @@ def add_parser(sub: argparse._SubParsersAction, common: argparse.ArgumentParser)
 
 
 def main(args: argparse.Namespace) -> int:
-    from limbscan.cli import main as cli
+    from limbscan.commands.run import print_summary
+    from limbscan.fileio import write_json
+    from limbscan.inputs import InputFolder
+    from limbscan.pipeline import compare_with_truth, run_scan
+    from limbscan.synth import synthesize
+    from limbscan.validation.report import compare_summary
 
     out = args.out or Path(tempfile.gettempdir()) / f"limbscan-demo-{args.phantom}-{args.preset}-{args.seed}"
     out = out.resolve()
     scan = out / "scan"
-    work = out / "work"
-    debug = ["--debug"] if getattr(args, "debug", False) else []
-    if not (scan / "ground_truth" / "limb.ply").is_file():
+    if not InputFolder(scan).has_ground_truth():
         log.info("rendering synthetic scan %s (%s, seed %d) into %s", args.phantom, args.preset,
                  args.seed, scan)
-        code = cli(["synth", "--phantom", args.phantom, "--preset", args.preset, "--seed",
-                    str(args.seed), "--out", str(scan), *debug])
-        if code != 0:
-            return code
-    code = cli(["run", str(scan), "--work", str(work), "--preset", args.preset, *debug])
-    if code != 0:
-        return code
-    result = work / "result" / "limb.ply"
-    if not result.is_file():
-        raise StageError("measure", f"the run finished without {result}")
-    meas = json.loads((work / "result" / "measurements.json").read_text())
+        synthesize(args.phantom, scan, preset=args.preset, seed=args.seed)
+    result = run_scan(scan, out / "work", args.preset)
+    print_summary(result.outcomes)
+    meas = result.measurements or {}
     print(f"\nROI volume {meas['volume_ml']:.1f} mL, ROI length {meas['roi_length_mm']:.1f} mm")
     for s in meas["slices"]:
         print(f"  height {s['height_mm']:7.1f} mm  perimeter {s['perimeter_mm']:7.1f} mm")
+    comp = compare_with_truth(result)
+    print(compare_summary(comp))
     report = out / "compare.json"
-    roi = yaml.safe_load((scan / "scan.yaml").read_text()).get("roi") or {}
-    roi_args = ["--roi-height", str(roi["height_mm"])] if roi.get("height_mm") else []
-    code = cli(["compare", str(result), str(scan / "ground_truth" / "limb.ply"), "--no-align",
-                *roi_args, "--json", str(report), *debug])
-    if not report.is_file():
-        raise LimbscanError("the comparison with the ground truth produced no report")
+    write_json(report, comp.to_json())
     print(f"\naccuracy against the ground truth: {report}")
-    print(f"HTML report of the run: {work / 'report' / 'report.html'}")
-    return code
+    print(f"HTML report of the run: {result.report_html}")
+    return 0

@@ -7,11 +7,9 @@ import logging
 from collections.abc import Sequence
 from pathlib import Path
 
-from limbscan.config import PRESETS, PipelineConfig, build_config
-from limbscan.inputs import ScanInput, inspect_folder, load_scan_info
-from limbscan.logs import add_file_log, remove_file_log
-from limbscan.runner import STAGE_NAMES, StageOutcome, run_pipeline
-from limbscan.scanfolder import ScanFolder
+from limbscan.config import PRESETS
+from limbscan.pipeline import run_scan
+from limbscan.runner import STAGE_NAMES, StageOutcome
 
 log = logging.getLogger(__name__)
 
@@ -41,19 +39,6 @@ def add_parser(sub: argparse._SubParsersAction, common: argparse.ArgumentParser)
     p.set_defaults(func=main)
 
 
-def prepare(folder: Path, preset: str | None = None, config_file: Path | None = None
-            ) -> tuple[ScanInput, PipelineConfig, str]:
-    """Check the scan folder and build its configuration."""
-    scan_yaml = folder / "scan.yaml"
-    info = load_scan_info(scan_yaml if scan_yaml.is_file() else None)
-    # The input kind decides the default preset; allow_mixed is only known after the config.
-    probe = inspect_folder(folder, allow_mixed=True)
-    chosen = preset or info.preset or ("video" if probe.kind == "video" else "photo")
-    config = build_config(chosen, info.config, str(scan_yaml), config_file)
-    scan_input = inspect_folder(folder, allow_mixed=config.frames.allow_mixed)
-    return scan_input, config, chosen
-
-
 def print_summary(outcomes: Sequence[StageOutcome]) -> None:
     from rich.console import Console
     from rich.table import Table
@@ -68,30 +53,7 @@ def print_summary(outcomes: Sequence[StageOutcome]) -> None:
 
 
 def main(args: argparse.Namespace) -> int:
-    scan_input, config, preset = prepare(args.folder, args.preset, args.config)
-    scan = ScanFolder(args.folder, args.work)
-    scan.create()
-    add_file_log(scan.log_file)
-    try:
-        log.info("scan %s (%s, %d file(s)), preset %s, work folder %s", scan.input_dir,
-                 scan_input.kind, len(scan_input.media), preset, scan.work_dir)
-        try:
-            outcomes = run_pipeline(scan, config, scan_input, from_stage=args.from_stage,
-                                    to_stage=args.to_stage, only=args.only, force=args.force)
-        finally:
-            _report(scan, scan_input, preset)
-        print_summary(outcomes)
-        log.info("report: %s", scan.report_html)
-    finally:
-        remove_file_log()
+    result = run_scan(args.folder, args.work, args.preset, args.config, from_=args.from_stage,
+                      to=args.to_stage, only=args.only, force=args.force)
+    print_summary(result.outcomes)
     return 0
-
-
-def _report(scan: ScanFolder, scan_input: ScanInput, preset: str) -> None:
-    """Write the HTML report of whatever has been produced (also after a failure)."""
-    from limbscan.report import write_report
-
-    try:
-        write_report(scan, scan_input, preset)
-    except Exception as exc:  # the report must never hide the run's own outcome
-        log.warning("could not write the report: %s", exc)

@@ -29,7 +29,8 @@ import trimesh
 import yaml
 
 from limbscan.errors import InputError
-from limbscan.fileio import replace_dir, write_bytes, write_image, write_json, write_text
+from limbscan.fileio import replace_dir, write_bytes, write_image, write_json
+from limbscan.inputs import InputFolder
 from limbscan.logs import progress
 from limbscan.scanfolder import frame_name
 from limbscan.synth import cameras as cm
@@ -277,9 +278,10 @@ def _render_into(tmp: Path, phantom: Phantom, phantom_name: str, cfg: SynthConfi
     dmap = imp.DistortionMap(camera) if camera.has_distortion else None
     rw, rh = (dmap.canvas_width, dmap.canvas_height) if dmap else (cfg.width, cfg.height)
     render_K = dmap.canvas_K if dmap else camera.K
-    gt = tmp / "ground_truth"
-    (gt / "masks" / "object").mkdir(parents=True)
-    (gt / "masks" / "limb").mkdir(parents=True)
+    folder = InputFolder(tmp)
+    gt_object, gt_limb = folder.truth_masks_dir("object"), folder.truth_masks_dir("limb")
+    gt_object.mkdir(parents=True)
+    gt_limb.mkdir(parents=True)
     renderer = Renderer(scene, rw, rh, cfg.samples)
     t_render = time.perf_counter()
     writer = VideoWriter(tmp / "video.mp4", cfg.width, cfg.height, cfg.fps, cfg.crf, cfg.x264_preset,
@@ -295,8 +297,8 @@ def _render_into(tmp: Path, phantom: Phantom, phantom_name: str, cfg: SynthConfi
                 if dmap:
                     ids = dmap.apply(ids, nearest=True)
                 name = frame_name(rec.index)
-                write_image(gt / "masks" / "object" / name, np.where(ids >= ID_BASE, 255, 0).astype(np.uint8))
-                write_image(gt / "masks" / "limb" / name, np.where(ids == ID_LIMB, 255, 0).astype(np.uint8))
+                write_image(gt_object / name, np.where(ids >= ID_BASE, 255, 0).astype(np.uint8))
+                write_image(gt_limb / name, np.where(ids == ID_LIMB, 255, 0).astype(np.uint8))
             if cfg.lens_blur_px > 0:
                 img = imp.apply_lens_blur(img, cfg.lens_blur_px)
             if rec.blur_px > 0:
@@ -310,7 +312,7 @@ def _render_into(tmp: Path, phantom: Phantom, phantom_name: str, cfg: SynthConfi
             if writer is not None:
                 writer.write(img)
             else:
-                write_jpeg(tmp / "photos" / f"photo_{rec.index:04d}.jpg", img, cfg.jpeg_quality)
+                write_jpeg(folder.photos_dir / f"photo_{rec.index:04d}.jpg", img, cfg.jpeg_quality)
         if writer is not None:
             writer.close()
             writer = None
@@ -320,24 +322,24 @@ def _render_into(tmp: Path, phantom: Phantom, phantom_name: str, cfg: SynthConfi
         renderer.release()
     render_s = time.perf_counter() - t_render
     # scan folder files
-    write_text(tmp / "camera.yaml", yaml.safe_dump(camera.to_yaml_dict(), sort_keys=False))
-    write_text(tmp / "scan.yaml", scan_yaml(phantom, cfg, layout, seed, phantom_name))
+    folder.save_camera(camera)
+    folder.save_scan_yaml(scan_yaml(phantom, cfg, layout, seed, phantom_name))
     ply = phantom.mesh.export(file_type="ply", encoding="binary")
-    write_bytes(gt / "limb.ply", ply if isinstance(ply, bytes) else str(ply).encode())
-    write_json(gt / "cameras.json", {"width": cfg.width, "height": cfg.height,
+    write_bytes(folder.truth_mesh, ply if isinstance(ply, bytes) else str(ply).encode())
+    write_json(folder.truth_cameras, {"width": cfg.width, "height": cfg.height,
                                      "frames": [r.to_json(camera.K) for r in records]})
-    write_json(gt / "markers.json", layout.to_json())
+    write_json(folder.truth_markers, layout.to_json())
     info = phantom.info()
     roi_z = roi_height_mm(phantom)
     info["roi"] = {"height_mm": roi_z, "analytic_volume_mm3": phantom.volume_above(roi_z),
                    "mesh_volume_mm3": mesh_volume_above(phantom.mesh, roi_z)}
-    write_json(gt / "phantom.json", info)
+    write_json(folder.truth_phantom, info)
     total = time.perf_counter() - t0
     summary = {"phantom": phantom_name, "preset": preset, "seed": seed,
                "config": dataclasses.asdict(cfg), "frames": len(records),
                "blurred_frames": sum(r.blur_px > 0 for r in records),
                "camera_distance_mm": distance, "render_size": [rw, rh]}
-    write_json(gt / "synth.json", summary)
+    write_json(folder.truth_synth, summary)
     summary = {**summary, "seconds_total": round(total, 2),
                "seconds_per_frame": round(render_s / max(len(records), 1), 4)}
     return SynthResult(out=tmp, n_frames=len(records), seconds=total,
