@@ -35,15 +35,17 @@ import open3d as o3d
 import trimesh
 
 from limbscan.config import load_preset
-from limbscan.dense.builtin import reconstruct
+from limbscan.dense.builtin import builtin_params, reconstruct
 from limbscan.dense.views import View
-from limbscan.runner import PeakMemory
-from limbscan.stages.dense import builtin_params, write_outputs
+from limbscan.inputs import InputFolder
+from limbscan.memory import PeakMemory
+from limbscan.stages.dense import write_outputs
 
 
 def load_gt_views(scan: Path, max_views: int, masks: str = "object") -> list[View]:
-    cams = json.loads((scan / "ground_truth" / "cameras.json").read_text())
-    mask_dir = scan / "ground_truth" / "masks" / masks
+    truth = InputFolder(scan)
+    cams = truth.load_truth_cameras()
+    mask_dir = truth.truth_masks_dir(masks)
     frames = {f["index"]: f for f in cams["frames"] if (mask_dir / f"frame_{f['index']:06d}.png").is_file()}
     idx = sorted(frames)
     if len(idx) > max_views:
@@ -59,7 +61,7 @@ def load_gt_views(scan: Path, max_views: int, masks: str = "object") -> list[Vie
                 if i >= max(wanted):
                     break
     else:
-        photos = sorted((scan / "photos").glob("*.jpg"))
+        photos = sorted(truth.photos_dir.glob("*.jpg"))
         for i in wanted:
             images[i] = cv2.imread(str(photos[i]))
     views = []
@@ -133,7 +135,7 @@ def main() -> int:
     ap.add_argument("--save", type=Path, default=None, help="folder for mesh.ply / points.ply")
     args = ap.parse_args()
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(message)s")
-    gt = trimesh.load(str(args.scan / "ground_truth" / "limb.ply"), force="mesh")
+    gt = trimesh.load(str(InputFolder(args.scan).truth_mesh), force="mesh")
     if args.mesh is not None:
         mesh = trimesh.load(str(args.mesh), force="mesh")
         _emit({"scan": str(args.scan), "mesh": str(args.mesh), "watertight": bool(mesh.is_watertight),

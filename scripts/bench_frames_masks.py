@@ -35,16 +35,15 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "src"))
 
 from limbscan.config import load_preset  # noqa: E402
+from limbscan.frames.video import probe_video  # noqa: E402
 from limbscan.inputs import inspect_folder  # noqa: E402
+from limbscan.masks.onnx import model_path  # noqa: E402
+from limbscan.masks.quality import mask_iou  # noqa: E402
 from limbscan.runner import run_pipeline  # noqa: E402
 from limbscan.scanfolder import ScanFolder  # noqa: E402
-from limbscan.segmentation import (  # noqa: E402
-    mask_iou,
-    model_path,
-)
 from limbscan.stages.frames import extract_frames  # noqa: E402
 from limbscan.stages.masks import segment  # noqa: E402
-from limbscan.testscene import (  # noqa: E402
+from limbscan.synth.scenes.drawn import (  # noqa: E402
     Scene,
     SceneRenderer,
     camera_yaml_text,
@@ -53,7 +52,6 @@ from limbscan.testscene import (  # noqa: E402
     scan_yaml_text,
     write_video,
 )
-from limbscan.video import probe_video  # noqa: E402
 
 BACKENDS: dict[str, dict[str, Any]] = {
     "onnx+grabcut": {"backend": "onnx", "refine": "grabcut"},
@@ -125,8 +123,8 @@ def bench_iou(folder: Path, preset: str, backends: list[str], priors: list[str],
     """Run stages A, C and B (the pipeline's order) on a synthetic scan with each backend
     and prior, and compare the selected frames' masks with the ground truth."""
     si = inspect_folder(folder)
-    gt_dir = folder / "ground_truth" / "masks" / "object"
     scan = ScanFolder(folder, work)
+    gt_dir = scan.input.truth_masks_dir("object")
     base = load_preset(preset)
     res: dict[str, Any] = {"scan": folder.name, "preset": preset}
     for name in backends:

@@ -40,12 +40,14 @@ import yaml
 from scipy.spatial.transform import Rotation
 
 from limbscan import srgb
-from limbscan.cli import main as cli_main
 from limbscan.config import PipelineConfig, load_preset
+from limbscan.errors import LimbscanError
 from limbscan.fileio import read_json, write_json, write_text
-from limbscan.inputs import ScanInput, inspect_folder
+from limbscan.inputs import InputFolder, ScanInput, inspect_folder
+from limbscan.logs import setup_console
 from limbscan.runner import STAGES, Stage, run_pipeline
 from limbscan.scanfolder import ScanFolder
+from limbscan.synth import synthesize
 
 # the targets for stage C on the ci scans
 TARGETS = {"corner_rms_rigid_mm": 0.05, "camera_centre_median_mm": 0.5, "scale_error_percent": 0.05,
@@ -95,8 +97,8 @@ def bench_one(folder: Path, every: int, correct_dilation: bool = True, tone: str
               linear_blur: float = 0.0, preset: str = "ci",
               dilation_edge: str | None = None, markers_options: dict[str, Any] | None = None,
               ) -> dict[str, Any]:
-    truth_m = read_json(folder / "ground_truth" / "markers.json")
-    truth_c = read_json(folder / "ground_truth" / "cameras.json")
+    truth_m = InputFolder(folder).load_truth_markers()
+    truth_c = InputFolder(folder).load_truth_cameras()
     gt_frames = {f["index"]: f for f in truth_c["frames"]}
     scan_input: ScanInput = inspect_folder(folder)
     images: dict[int, np.ndarray] = {}
@@ -205,11 +207,12 @@ def main() -> int:
     results: dict[str, Any] = {}
     for ph in args.phantoms:
         folder = args.cache / f"{ph}-{args.preset}-{args.seed}"
-        if not (folder / "ground_truth" / "markers.json").is_file():
-            code = cli_main(["synth", "--phantom", ph, "--preset", args.preset, "--seed", str(args.seed),
-                             "--out", str(folder)])
-            if code != 0:
-                print(f"synth {ph} failed ({code})", file=sys.stderr)
+        if not InputFolder(folder).truth_markers.is_file():
+            setup_console()  # the render's progress, as `limbscan synth` shows it
+            try:
+                synthesize(ph, folder, preset=args.preset, seed=args.seed)
+            except LimbscanError as exc:
+                print(f"synth {ph} failed: {exc.one_line()}", file=sys.stderr)
                 continue
         results[ph] = bench_one(folder, args.every, args.correct_dilation, args.tone,
                                 args.linear_blur, args.preset, args.dilation_edge, options)

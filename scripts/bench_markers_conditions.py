@@ -23,20 +23,25 @@ from typing import Any
 
 from bench_markers import TARGETS, bench_one, markdown_table, markers_options
 
-from limbscan.cli import main as cli_main
+from limbscan.errors import LimbscanError
 from limbscan.fileio import write_json, write_text
+from limbscan.inputs import InputFolder
+from limbscan.logs import setup_console
+from limbscan.synth import synthesize
 
-CONDITIONS: dict[str, list[str]] = {
-    "photo (DICT_4X4_50, 20 mm)": [],
-    "DICT_6X6_250, 30 mm": ["--markers", "DICT_6X6_250:30"],
-    "DICT_5X5_100, 15 mm": ["--markers", "DICT_5X5_100:15"],
-    "lens blur 1 px": ["--lens-blur", "1.0"],
-    "lens blur 2 px": ["--lens-blur", "2.0"],
-    "sharpened (unsharp mask 1.0)": ["--sharpen", "1.0"],
-    "uneven light (60 % fall-off)": ["--shading", "0.6"],
-    "all: 6x6 30 mm, blur 1 px, sharpened, uneven light": [
-        "--markers", "DICT_6X6_250:30", "--lens-blur", "1.0", "--sharpen", "1.0", "--shading", "0.5"],
+CONDITIONS: dict[str, dict[str, Any]] = {
+    "photo (DICT_4X4_50, 20 mm)": {},
+    "DICT_6X6_250, 30 mm": {"marker_dictionary": "DICT_6X6_250", "marker_size_mm": 30.0},
+    "DICT_5X5_100, 15 mm": {"marker_dictionary": "DICT_5X5_100", "marker_size_mm": 15.0},
+    "lens blur 1 px": {"lens_blur_px": 1.0},
+    "lens blur 2 px": {"lens_blur_px": 2.0},
+    "sharpened (unsharp mask 1.0)": {"sharpen": 1.0},
+    "uneven light (60 % fall-off)": {"shading": 0.6},
+    "all: 6x6 30 mm, blur 1 px, sharpened, uneven light": {
+        "marker_dictionary": "DICT_6X6_250", "marker_size_mm": 30.0, "lens_blur_px": 1.0,
+        "sharpen": 1.0, "shading": 0.5},
 }
+"""The synth options (``limbscan.synth.synthesize`` overrides) of each condition."""
 
 
 def main() -> int:
@@ -52,17 +57,19 @@ def main() -> int:
     ap.add_argument("--out", type=Path, default=Path("/tmp/limbscan-bench/markers-conditions"))
     args = ap.parse_args()
     options = markers_options(args.markers_option)
+    width, height = (int(v) for v in args.size.lower().split("x"))
     results: dict[str, Any] = {}
     for k, (name, extra) in enumerate(CONDITIONS.items()):
         if args.conditions and name not in args.conditions:
             continue
         folder = args.cache / f"{args.phantom}-photo-{args.size}-{args.shots}-{args.seed}-c{k}"
-        if not (folder / "ground_truth" / "markers.json").is_file():
-            code = cli_main(["synth", "--phantom", args.phantom, "--preset", "photo", "--size", args.size,
-                             "--shots", str(args.shots), "--seed", str(args.seed), "--out", str(folder),
-                             "--overwrite", *extra])
-            if code != 0:
-                print(f"synth {name} failed ({code})", file=sys.stderr)
+        if not InputFolder(folder).truth_markers.is_file():
+            setup_console()  # the render's progress, as `limbscan synth` shows it
+            try:
+                synthesize(args.phantom, folder, preset="photo", seed=args.seed, overwrite=True,
+                           width=width, height=height, shots=args.shots, **extra)
+            except LimbscanError as exc:
+                print(f"synth {name} failed: {exc.one_line()}", file=sys.stderr)
                 continue
         r = bench_one(folder, 0, preset="photo", markers_options=options)
         results[name] = {"synth_options": extra, **r}

@@ -41,8 +41,8 @@ from scipy import integrate
 
 from limbscan.config import SmoothConfig
 from limbscan.inputs import RoiSpec
-from limbscan.measurement import measure_mesh, slice_perimeters
-from limbscan.smoothing import smooth_limb
+from limbscan.measure.figures import measure_mesh, slice_perimeters
+from limbscan.smooth.mesh import smooth_limb
 from limbscan.synth.phantoms import PARAMETRIC, SHAPES, ParametricShape, get_phantom
 
 
@@ -122,14 +122,13 @@ def bench_phantom(name: str, refines: list[float | None]) -> dict[str, Any]:
 
 def bench_dense(mesh_path: Path, scan: Path, roi_length: float | None,
                 refines: list[float | None]) -> dict[str, Any]:
-    from limbscan.inputs import load_scan_info
-    from limbscan.measurement import load_mesh
+    from limbscan.inputs import InputFolder
+    from limbscan.meshio import load_mesh
 
     raw = load_mesh(mesh_path)
-    gt_mesh = load_mesh(scan / "ground_truth" / "limb.ply")
-    scan_yaml = scan / "scan.yaml"
-    roi = RoiSpec(length_mm=roi_length) if roi_length else \
-        load_scan_info(scan_yaml if scan_yaml.is_file() else None).roi
+    truth = InputFolder(scan)
+    gt_mesh = load_mesh(truth.truth_mesh)
+    roi = RoiSpec(length_mm=roi_length) if roi_length else truth.load_scan_info().roi
     gt = measure_mesh(gt_mesh, roi, 10)
     out: dict[str, Any] = {"dense_mesh": str(mesh_path), "scan": str(scan),
                            "faces": len(raw.faces), "roi": dataclasses.asdict(roi), "runs": []}

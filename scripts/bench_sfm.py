@@ -20,7 +20,7 @@ sparse limb points to ``ground_truth/limb.ply``. The inputs (``--inputs``):
 
 Scans come from ``limbscan synth`` (cached in /tmp/limbscan-cache/<phantom>-<preset>-<seed>/;
 rendered if absent) or, with ``--test-scene``, from the small ray-cast scene of
-tests/test_sfm_scene.py (when synth is unavailable).
+``limbscan.synth.scenes.raycast`` (when synth is unavailable).
 
     .venv/bin/python scripts/bench_sfm.py --phantoms tt-conical --preset ci
     .venv/bin/python scripts/bench_sfm.py --preset video --phantoms tt-conical --threads 2
@@ -35,7 +35,6 @@ import argparse
 import json
 import logging
 import shutil
-import sys
 import time
 from pathlib import Path
 from typing import Any
@@ -68,15 +67,17 @@ def short(phantom: str) -> str:
 
 
 def synth_scan(phantom: str, preset: str, seed: int) -> Path:
-    from limbscan.cli import main as cli
+    from limbscan.errors import LimbscanError
+    from limbscan.inputs import InputFolder
+    from limbscan.synth import synthesize
 
     out = CACHE / f"{short(phantom)}-{preset}-{seed}"
-    if not (out / "ground_truth" / "limb.ply").is_file():
+    if not InputFolder(out).has_ground_truth():
         CACHE.mkdir(parents=True, exist_ok=True)
-        code = cli(["synth", "--phantom", phantom, "--preset", preset, "--seed", str(seed),
-                    "--out", str(out)])
-        if code != 0:
-            raise SystemExit(f"limbscan synth {phantom} {preset} failed with exit code {code}")
+        try:
+            synthesize(phantom, out, preset=preset, seed=seed)
+        except LimbscanError as exc:
+            raise SystemExit(f"limbscan synth {phantom} {preset} failed: {exc.one_line()}") from exc
     return out
 
 
@@ -109,15 +110,13 @@ def prepare_from_synth(scan_dir: Path, n_frames: int, work: Path, seed: int) -> 
     (sharp frames only, as stage A keeps; the ground truth marks motion-blurred ones)."""
     import cv2
 
-    from limbscan.inputs import inspect_folder
+    from limbscan.inputs import InputFolder, inspect_folder
     from limbscan.scanfolder import ScanFolder, frame_name
+    from limbscan.synth.scenes.raycast import perturb
 
-    sys.path.insert(0, str(ROOT / "tests"))
-    from test_sfm_scene import perturb
-
-    gt = json.loads((scan_dir / "ground_truth" / "cameras.json").read_text())
-    entries = gt["frames"]
-    mask_dir = scan_dir / "ground_truth" / "masks" / "object"
+    truth = InputFolder(scan_dir)
+    entries = truth.load_truth_cameras()["frames"]
+    mask_dir = truth.truth_masks_dir("object")
     # like stage A: one frame per slot, the nearest sharp one (with a ground-truth mask
     # where the scan has masks for a sample of frames only)
     usable = [i for i, e in enumerate(entries) if not e.get("blurred", False)
@@ -154,24 +153,26 @@ def prepare_from_synth(scan_dir: Path, n_frames: int, work: Path, seed: int) -> 
     h, w = next(iter(images.values())).shape[:2]
     (scan.frames_camera).write_text(json.dumps(cam.scaled(w, h).to_yaml_dict()))
     scan.marker_cameras.write_text(json.dumps({"frames": frames}))
-    return scan_dir / "ground_truth"
+    return truth.ground_truth_dir
 
 
 def prepare_with_pipeline(scan_dir: Path, work: Path, preset: str) -> Path:
     """Run stages A-C (frames, markers, masks) on ``scan_dir`` into ``work`` as ``limbscan
     run`` does; return the scan's ground-truth folder."""
-    from limbscan.cli import main as cli
+    from limbscan.errors import LimbscanError
+    from limbscan.inputs import InputFolder
+    from limbscan.pipeline import run_scan
 
-    code = cli(["run", str(scan_dir), "--work", str(work), "--preset", preset, "--to", "masks"])
-    if code != 0:
-        raise SystemExit(f"limbscan run --to masks on {scan_dir} failed with exit code {code}")
-    return scan_dir / "ground_truth"
+    try:
+        run_scan(scan_dir, work, preset=preset, to="masks")
+    except LimbscanError as exc:
+        raise SystemExit(f"limbscan run --to masks on {scan_dir} failed: {exc.one_line()}") from exc
+    return InputFolder(scan_dir).ground_truth_dir
 
 
 def prepare_test_scene(n_frames: int, root: Path, seed: int) -> Path:
     """The tests' ray-cast scene, ``n_frames`` on three rings; returns its truth folder."""
-    sys.path.insert(0, str(ROOT / "tests"))
-    from test_sfm_scene import Scene, base_mesh, limb_mesh, ring_cameras, write_scan
+    from limbscan.synth.scenes.raycast import Scene, base_mesh, limb_mesh, ring_cameras, write_scan
 
     per_ring = max(4, n_frames // 3)
     cams = ring_cameras(per_ring, (15.0, 35.0, 60.0))
@@ -188,13 +189,13 @@ def run_matcher(prepared: Path, matcher: str, preset: str, extra: dict[str, Any]
                 truth: Path, threads: int) -> dict[str, Any]:
     import pycolmap
 
-    from limbscan import colmap_sfm as cs
     from limbscan.config import RuntimeConfig, load_preset, overlay
     from limbscan.errors import LimbscanError
     from limbscan.inputs import inspect_folder
-    from limbscan.runner import PeakMemory
+    from limbscan.memory import PeakMemory
     from limbscan.scanfolder import ScanFolder
     from limbscan.stages.sfm import reconstruct_sparse
+    from limbscan.validation.sfm_truth import ground_truth_errors, load_truth_centres
 
     cfg = overlay(load_preset(preset), {"sfm": {**SCHEMES[matcher], **extra}}, "bench")
     import dataclasses
@@ -217,8 +218,8 @@ def run_matcher(prepared: Path, matcher: str, preset: str, extra: dict[str, Any]
     row["peak_mb"] = round(mem.peak_mb)
     rep = json.loads(scan.sfm_report.read_text())
     rec = pycolmap.Reconstruction(scan.sfm_model_dir)
-    errors = cs.ground_truth_errors(rec, cs.load_truth_centres(truth / "cameras.json"),
-                                    truth / "limb.ply")
+    errors = ground_truth_errors(rec, load_truth_centres(truth / "cameras.json"),
+                                 truth / "limb.ply")
     row.update(status="ok", frames=rep["frames"], registered=rep["registered"],
                registered_fraction=rep["registered_fraction"], strategy=rep["strategy"],
                pairs=rep["pairs"], points=rep["points"],

@@ -9,11 +9,12 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from limbscan.calibration import BoardSpec, calibrate
+from limbscan.calibration import BoardSpec, calibrate, write_camera_yaml
 from limbscan.cli import main as cli_main
 from limbscan.errors import StageError
 from limbscan.inputs import load_camera
-from limbscan.targets import CharucoSpec, Drawing, charuco_sheet, look_at, plane_texture, render_view
+from limbscan.synth.cameras import look_at
+from limbscan.targets import CharucoSpec, Drawing, charuco_sheet, plane_texture, render_view
 
 W, H = 800, 600
 K_TRUE = np.array([[700.0, 0.0, 403.2], [0.0, 705.0, 297.6], [0.0, 0.0, 1.0]])
@@ -49,7 +50,7 @@ def test_charuco_calibration_recovers_intrinsics(tmp_path: Path) -> None:
     views = tmp_path / "views"
     board_views(charuco_sheet(CharucoSpec()), 22, views)
     out = tmp_path / "camera.yaml"
-    assert cli_main(["calibrate", str(views), "--out", str(out)]) == 0
+    write_camera_yaml(out, calibrate(views, BoardSpec()), BoardSpec(), views)
     cam = load_camera(out)  # the file the pipeline reads
     assert cam.model == "OPENCV" and (cam.width, cam.height) == (W, H)
     assert abs(cam.fx / K_TRUE[0, 0] - 1) < 0.002

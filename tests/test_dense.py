@@ -15,16 +15,17 @@ import pytest
 import trimesh
 from scipy.spatial.transform import Rotation
 
-from dense_scene import ground_truth_mesh, scene_views
 from limbscan.config import PipelineConfig, build_config
 from limbscan.dense import openmvs
 from limbscan.dense.builtin import BuiltinParams, reconstruct
+from limbscan.dense.model import load_sfm_views
 from limbscan.dense.stereo import refine_ncc
 from limbscan.dense.views import View, select_pairs, select_references
 from limbscan.errors import LimbscanError, MissingToolError, StageError
 from limbscan.inputs import inspect_folder
 from limbscan.scanfolder import ScanFolder
-from limbscan.stages.dense import load_sfm_views, read_sfm_model, reconstruct_dense
+from limbscan.stages.dense import reconstruct_dense
+from limbscan.synth.scenes.dome import ground_truth_mesh, scene_views
 
 
 @pytest.fixture(scope="module")
@@ -167,8 +168,9 @@ def test_wide_pair_keeps_an_off_centre_object_in_frame(swap: bool) -> None:
     (about 20 degrees each) moves it by ~120 px, out of a rectified image of the original
     size and principal point (0 % covered; 5-19 % with the dome centred). The rectified
     frame follows the mask: most of the dome gets depths, and right ones."""
-    from dense_scene import AXES, CENTER, TARGET, look_at, render
     from limbscan.dense.stereo import compute_depth
+    from limbscan.synth.cameras import look_at
+    from limbscan.synth.scenes.dome import AXES, CENTER, TARGET, render
 
     w, h, f, dist = 320, 240, 330.0, 430.0
     K = np.array([[f, 0, (w - 1) / 2], [0, f, (h - 1) / 2], [0, 0, 1.0]])
@@ -350,14 +352,13 @@ def _scan_folder(tmp_path: Path, views: list[View], empty_masks: bool = False
     (folder / "camera.yaml").write_text(CAMERA_YAML.format(w=256, h=192, f=265.0, cx=127.5, cy=95.5))
     scan = ScanFolder(folder, tmp_path / "work")
     scan.create()
-    sfm = scan.final_stage_dir("sfm")
-    _write_model(sfm / "model", views)
-    (sfm / "images").mkdir(parents=True)
-    (sfm / "masks").mkdir(parents=True)
+    _write_model(scan.sfm_model_dir, views)
+    scan.sfm_images_dir.mkdir(parents=True)
+    scan.sfm_masks_dir.mkdir(parents=True)
     for v in views:
-        cv2.imwrite(str(sfm / "images" / f"{v.name}.png"), v.image)
+        cv2.imwrite(str(scan.sfm_images_dir / f"{v.name}.png"), v.image)
         m = np.zeros_like(v.mask) if empty_masks else v.mask
-        cv2.imwrite(str(sfm / "masks" / f"{v.name}.png"), m.astype(np.uint8) * 255)
+        cv2.imwrite(str(scan.sfm_masks_dir / f"{v.name}.png"), m.astype(np.uint8) * 255)
     return folder, scan, build_config("ci")
 
 
@@ -366,8 +367,8 @@ def test_sfm_views_use_opencv_pixel_centres(tmp_path: Path, views: list[View]) -
     # (OpenCV, pixel centres at integers) project with; taken as it is, every depth map
     # was shifted by half a pixel (0.3 mm outward on the tip of a ci scan)
     _, scan, _ = _scan_folder(tmp_path, views[:3])
-    sfm = scan.final_stage_dir("sfm")
-    loaded = load_sfm_views(read_sfm_model(sfm / "model"), sfm / "model", sfm / "images", sfm / "masks")
+    loaded = load_sfm_views(scan.load_sfm_model(), scan.sfm_model_dir, scan.sfm_images_dir,
+                            scan.sfm_masks_dir)
     assert [v.name for v in loaded] == [f"{v.name}.png" for v in views[:3]]
     for got, want in zip(loaded, views[:3], strict=True):
         np.testing.assert_allclose(got.K, want.K, atol=1e-9)

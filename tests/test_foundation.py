@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
 import subprocess
@@ -14,8 +15,9 @@ import pytest
 
 from limbscan.cli import build_parser, main
 from limbscan.config import PipelineConfig, build_config, from_dict, load_preset, overlay
-from limbscan.errors import ConfigError, InputError, StageError
+from limbscan.errors import ConfigError, InputError, LimbscanError, StageError
 from limbscan.inputs import ScanInput, inspect_folder
+from limbscan.pipeline import run_scan
 from limbscan.runner import STAGES, Stage, read_done, run_pipeline, select_stages
 from limbscan.scanfolder import STAGE_FOLDERS, ScanFolder, default_work_dir
 
@@ -104,8 +106,8 @@ def test_wrong_type_is_an_error() -> None:
 def test_scan_yaml_overrides_are_strict(tmp_path: Path) -> None:
     folder = make_scan(tmp_path)
     (folder / "scan.yaml").write_text("config:\n  frames:\n    target_frame: 3\n")
-    code = main(["run", str(folder), "--work", str(tmp_path / "w")])
-    assert code != 0
+    with pytest.raises(ConfigError, match=r"frames\.target_frame"):
+        run_scan(folder, tmp_path / "w")
 
 
 @pytest.mark.parametrize("case", ["missing", "empty", "mixed", "no_camera", "bad_camera"])
@@ -258,7 +260,8 @@ def test_input_folder_is_byte_identical_after_a_run(tmp_path: Path) -> None:
     before = tree_digest(folder)
     scan = ScanFolder(folder)          # default work folder, next to the input
     run_pipeline(scan, PipelineConfig(), inspect_folder(folder), stages=small_stages())
-    main(["run", str(folder), "--to", "frames"])   # the real CLI and stage, whatever its outcome
+    with contextlib.suppress(LimbscanError):      # the real stage, whatever its outcome
+        run_scan(folder, to="frames")
     assert tree_digest(folder) == before
     assert sorted(p.name for p in folder.iterdir()) == ["camera.yaml", "scan.yaml", "video.mp4"]
     assert scan.work_dir.is_dir()

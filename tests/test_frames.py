@@ -13,8 +13,11 @@ import pytest
 
 from limbscan.cli import main
 from limbscan.config import FramesConfig
-from limbscan.stages.frames import marker_frame_indices, select_frames, sharpness
-from limbscan.testscene import (
+from limbscan.frames.select import marker_frame_indices, select_frames, sharpness
+from limbscan.inputs import InputFolder
+from limbscan.pipeline import run_scan
+from limbscan.scanfolder import ScanFolder
+from limbscan.synth.scenes.drawn import (
     Scene,
     SceneRenderer,
     camera_yaml_text,
@@ -58,17 +61,21 @@ def video_scan(tmp_path_factory: pytest.TempPathFactory, source_frames: list[np.
     return folder
 
 
-def _run(folder: Path, work: Path, *extra: str) -> int:
-    return main(["run", str(folder), "--work", str(work), "--to", "frames", *extra])
+def _frames(folder: Path, work: Path, config: Path | None = None) -> ScanFolder:
+    """Stage A on ``folder`` into ``work``; the work folder."""
+    return run_scan(folder, work, config=config, to="frames").folder
 
 
-def _run_config(folder: Path, tmp_path: Path, config_yaml: str) -> Path:
+def _cli(folder: Path, work: Path) -> int:
+    """`limbscan run FOLDER --work WORK --to frames`: its exit status (its error on stderr)."""
+    return main(["run", str(folder), "--work", str(work), "--to", "frames"])
+
+
+def _run_config(folder: Path, tmp_path: Path, config_yaml: str) -> ScanFolder:
     """Stage A on ``folder`` with a config file holding ``config_yaml``; the work folder."""
     cfg = tmp_path / "c.yaml"
     cfg.write_text(config_yaml)
-    work = tmp_path / "work"
-    assert _run(folder, work, "--config", str(cfg)) == 0
-    return work
+    return _frames(folder, tmp_path / "work", cfg)
 
 
 def _psnr(a: np.ndarray, b: np.ndarray) -> float:
@@ -99,25 +106,23 @@ def test_sharpness_orders_blur(source_frames: list[np.ndarray]) -> None:
 
 def test_video_selection_end_to_end(video_scan: Path, tmp_path: Path,
                                     source_frames: list[np.ndarray]) -> None:
-    work = tmp_path / "work"
-    assert _run(video_scan, work) == 0
-    frames_dir = work / "01_frames"
-    report = json.loads((frames_dir / "report.json").read_text())
+    scan = _frames(video_scan, tmp_path / "work")
+    report = json.loads(scan.frames_report.read_text())
     kept = report["selected_indices"]
     assert report["decoded"] == N_FRAMES
     assert 5 <= len(kept) <= 15
-    files = sorted(p.name for p in (frames_dir / "images").glob("*.png"))
+    files = sorted(p.name for p in scan.frames_dir.glob("*.png"))
     assert files == [f"frame_{i:06d}.png" for i in kept]
     # No blurred frame is kept when a sharp frame lies within its window (here: always).
     assert not set(kept) & BLURRED, f"blurred frames kept: {sorted(set(kept) & BLURRED)}"
     # Frames are the source frames (upright, full size) keyed by source index.
-    img = cv2.imread(str(frames_dir / "images" / files[0]))
+    img = cv2.imread(str(scan.frames_dir / files[0]))
     assert img.shape == (SCENE.height, SCENE.width, 3)
     assert _psnr(img, source_frames[kept[0]]) > 28
-    cam = json.loads((frames_dir / "camera.json").read_text())
+    cam = json.loads(scan.frames_camera.read_text())
     assert (cam["width"], cam["height"]) == (SCENE.width, SCENE.height)
     assert cam["fx"] == pytest.approx(SCENE.focal)
-    assert (frames_dir / "sharpness.png").stat().st_size > 1000
+    assert scan.frames_plot.stat().st_size > 1000
     reasons = {f["reason"] for f in report["frames"]}
     assert "below the local sharpness threshold" in reasons
 
@@ -136,26 +141,26 @@ def test_marker_frame_indices_spread_over_the_rest() -> None:
 
 
 def test_marker_frames_are_written_apart(video_scan: Path, tmp_path: Path) -> None:
-    work = _run_config(video_scan, tmp_path, "frames:\n  marker_frames: 6\n")
-    report = json.loads((work / "01_frames" / "report.json").read_text())
+    scan = _run_config(video_scan, tmp_path, "frames:\n  marker_frames: 6\n")
+    report = json.loads(scan.frames_report.read_text())
     extra, kept = report["marker_frame_indices"], report["selected_indices"]
     assert len(extra) == 6 and not set(extra) & set(kept) and not set(extra) & BLURRED
-    files = sorted(p.name for p in (work / "01_frames" / "marker_frames").glob("*.png"))
+    files = sorted(p.name for p in scan.marker_frames_dir.glob("*.png"))
     assert files == [f"frame_{i:06d}.png" for i in extra]
     # the other stages see only the selected frames
-    images = sorted(p.name for p in (work / "01_frames" / "images").glob("*.png"))
+    images = sorted(p.name for p in scan.frames_dir.glob("*.png"))
     assert images == [f"frame_{i:06d}.png" for i in kept]
-    grey = cv2.imread(str(work / "01_frames" / "marker_frames" / files[0]), cv2.IMREAD_UNCHANGED)
+    grey = cv2.imread(str(scan.marker_frames_dir / files[0]), cv2.IMREAD_UNCHANGED)
     assert grey.shape == (SCENE.height, SCENE.width)
 
 
 def test_max_side_scales_frames_and_intrinsics(video_scan: Path, tmp_path: Path) -> None:
-    work = _run_config(video_scan, tmp_path, "frames:\n  max_side: 160\n")
-    cam = json.loads((work / "01_frames" / "camera.json").read_text())
+    scan = _run_config(video_scan, tmp_path, "frames:\n  max_side: 160\n")
+    cam = json.loads(scan.frames_camera.read_text())
     assert (cam["width"], cam["height"]) == (160, 120)
     assert cam["fx"] == pytest.approx(SCENE.focal / 2)
     assert cam["cx"] == pytest.approx((SCENE.K[0, 2] + 0.5) / 2 - 0.5)
-    img = cv2.imread(str(next((work / "01_frames" / "images").glob("*.png"))))
+    img = cv2.imread(str(next(scan.frames_dir.glob("*.png"))))
     assert img.shape[:2] == (120, 160)
 
 
@@ -168,13 +173,12 @@ def test_rotated_video_is_upright(tmp_path: Path, source_frames: list[np.ndarray
     # counter-clockwise (ffprobe: rotation 90), which ffmpeg applies when decoding.
     subprocess.run(["ffmpeg", "-v", "error", "-y", "-i", str(plain), "-c", "copy",
                     "-metadata:s:v", "rotate=90", str(folder / "video.mp4")], check=True)
-    work = tmp_path / "work"
-    assert _run(folder, work) == 0
-    report = json.loads((work / "01_frames" / "report.json").read_text())
+    scan = _frames(folder, tmp_path / "work")
+    report = json.loads(scan.frames_report.read_text())
     assert report["rotation_deg"] == 90
     assert report["upright_size"] == [SCENE.height, SCENE.width]
     i = report["selected_indices"][0]
-    img = cv2.imread(str(work / "01_frames" / "images" / f"frame_{i:06d}.png"))
+    img = cv2.imread(str(scan.frame_path(i)))
     assert img.shape == (SCENE.width, SCENE.height, 3)
     cw = cv2.rotate(source_frames[i], cv2.ROTATE_90_CLOCKWISE)
     ccw = cv2.rotate(source_frames[i], cv2.ROTATE_90_COUNTERCLOCKWISE)
@@ -186,7 +190,7 @@ def test_rotated_video_with_sensor_camera_is_an_error(tmp_path: Path, video_scan
     folder = _scan_folder(tmp_path / "rot", config=CONFIG)  # camera.yaml 320x240
     subprocess.run(["ffmpeg", "-v", "error", "-y", "-i", str(video_scan / "video.mp4"), "-c",
                     "copy", "-metadata:s:v", "rotate=90", str(folder / "video.mp4")], check=True)
-    assert _run(folder, tmp_path / "work") != 0
+    assert _cli(folder, tmp_path / "work") != 0
     err = capsys.readouterr().err
     assert "camera.yaml" in err and "240x320" in err and "fix:" in err
 
@@ -208,12 +212,11 @@ def test_stills_exif_orientation_and_blur(tmp_path: Path, source_frames: list[np
         exif = Image.Exif()
         exif[0x0112] = 6  # stored landscape, to be shown rotated 90 degrees clockwise
         pil.save(photos / f"IMG_{k:04d}.jpg", quality=95, exif=exif)
-    work = tmp_path / "work"
-    assert _run(folder, work) == 0
-    report = json.loads((work / "01_frames" / "report.json").read_text())
+    scan = _frames(folder, tmp_path / "work")
+    report = json.loads(scan.frames_report.read_text())
     assert report["rejected"] == ["IMG_0002.jpg"]
     assert report["selected_indices"] == [0, 1, 3, 4, 5]
-    img = cv2.imread(str(work / "01_frames" / "images" / "frame_000001.png"))
+    img = cv2.imread(str(scan.frame_path(1)))
     assert img.shape == (SCENE.width, SCENE.height, 3)
     assert _psnr(img, cv2.rotate(source_frames[5], cv2.ROTATE_90_CLOCKWISE)) > 26
     assert any("IMG_0002.jpg" in r.getMessage() for r in caplog.records)
@@ -224,7 +227,7 @@ def test_stills_exif_orientation_and_blur(tmp_path: Path, source_frames: list[np
 
 def _expect_error(folder: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str],
                   *needles: str) -> str:
-    code = _run(folder, tmp_path / "work")
+    code = _cli(folder, tmp_path / "work")
     err = capsys.readouterr().err.strip().splitlines()
     assert code != 0
     line = err[-1]
@@ -275,12 +278,11 @@ def test_synth_scan_never_keeps_blurred_frames(synth_scan, tmp_path: Path) -> No
     """On a real `limbscan synth` ci scan: no frame the generator blurred is kept while a
     sharp frame lies within its window."""
     folder = synth_scan("tt-conical", "ci", 0)
-    cams = json.loads((folder / "ground_truth" / "cameras.json").read_text())
+    cams = InputFolder(folder).load_truth_cameras()
     blurred = {f["index"] for f in cams["frames"] if f.get("blurred", False)}
     assert blurred, "the ci preset blurs some frames"
-    work = tmp_path / "work"
-    assert _run(folder, work) == 0
-    report = json.loads((work / "01_frames" / "report.json").read_text())
+    scan = _frames(folder, tmp_path / "work")
+    report = json.loads(scan.frames_report.read_text())
     kept, half = report["selected_indices"], report["window_frames"] // 2
     n = report["decoded"]
     bad = [i for i in kept if i in blurred
@@ -292,7 +294,7 @@ def test_synth_scan_never_keeps_blurred_frames(synth_scan, tmp_path: Path) -> No
 def test_stream_frames_selects_many_frames(tmp_path: Path) -> None:
     """A selection of 150 of 300 frames (a 2-minute video's kept frames) decodes: a flat
     ffmpeg select sum of that many terms failed to parse."""
-    from limbscan.video import probe_video, stream_frames
+    from limbscan.frames.video import probe_video, stream_frames
 
     rng = np.random.default_rng(0)
     frames = [np.full((48, 64, 3), (i * 37) % 256, np.uint8) + rng.integers(0, 3, (48, 64, 3),

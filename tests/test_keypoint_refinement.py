@@ -1,4 +1,4 @@
-"""The local surface model of the keypoint refinement (`limbscan.keypoint_refinement`).
+"""The local surface model of the keypoint refinement (`limbscan.sfm.keypoints`).
 
 The refinement itself runs on the rendered sfm scene in tests/test_sfm.py."""
 
@@ -6,7 +6,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from limbscan.keypoint_refinement import local_surfaces
+from limbscan.sfm.keypoints import local_surfaces
 
 
 def _cylinder_patch(radius: float = 50.0) -> np.ndarray:

@@ -17,14 +17,19 @@ import pytest
 from scipy.spatial.transform import Rotation
 from scipy.stats import norm
 
-from limbscan import aruco
 from limbscan.config import MarkersConfig, PipelineConfig
 from limbscan.errors import ConfigError, StageError
 from limbscan.fileio import read_json, write_json
 from limbscan.inputs import CameraIntrinsics, MarkerSpec, ScanInfo, ScanInput
+from limbscan.markers.detect import MarkerDetector, quad_problem
+from limbscan.markers.dictionary import get_dictionary, square_points
+from limbscan.markers.geometry import invert, pose_matrix, project, rms, tag_pose_candidates, undistort_points
+from limbscan.markers.map import MarkerMap, _camera_from_map, marker_frame, tag_groups
+from limbscan.markers.refine import _edge_offsets, refine_corners, remove_dilation
 from limbscan.runner import Stage, run_pipeline
 from limbscan.scanfolder import ScanFolder
-from limbscan.targets import look_at, marker_base, plane_texture, render_view
+from limbscan.synth.cameras import look_at
+from limbscan.targets import marker_base, plane_texture, render_view
 
 W, H = 640, 360
 K = np.array([[560.0, 0.0, 319.5], [0.0, 560.0, 179.5], [0.0, 0.0, 1.0]])
@@ -38,7 +43,7 @@ def ring(ids: list[int], radius: float = 60.0, phase: float = 0.0) -> dict[int, 
 
 
 def truth_corners(centres: dict[int, tuple[float, float]]) -> dict[int, np.ndarray]:
-    return {i: aruco.square_points(SIZE) + np.array([x, y, 0.0]) for i, (x, y) in centres.items()}
+    return {i: square_points(SIZE) + np.array([x, y, 0.0]) for i, (x, y) in centres.items()}
 
 
 def orbit(n: int, radius: float = 260.0, seed: int = 0) -> list[tuple[np.ndarray, np.ndarray]]:
@@ -58,7 +63,7 @@ def distort(img: np.ndarray, Kd: np.ndarray, dist: np.ndarray) -> np.ndarray:
     h, w = img.shape
     u, v = np.meshgrid(np.arange(w, dtype=np.float64), np.arange(h, dtype=np.float64))
     pts = np.stack([u.ravel(), v.ravel()], axis=1).reshape(-1, 1, 2)
-    und = aruco.undistort_points(pts, Kd, dist).reshape(h, w, 2).astype(np.float32)
+    und = undistort_points(pts, Kd, dist).reshape(h, w, 2).astype(np.float32)
     return cv2.remap(img, und[..., 0], und[..., 1], cv2.INTER_LINEAR, borderValue=90)
 
 
@@ -123,18 +128,18 @@ def kabsch(src: np.ndarray, dst: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 # ---------------------------------------------------------------------------- unit tests
 def test_unknown_dictionary_is_a_config_error() -> None:
     with pytest.raises(ConfigError, match="DICT_4X4_51"):
-        aruco.get_dictionary("DICT_4X4_51")
+        get_dictionary("DICT_4X4_51")
     with pytest.raises(ConfigError, match="do not exist"):
-        aruco.MarkerDetector("DICT_4X4_50", expected_ids=[3, 60])
+        MarkerDetector("DICT_4X4_50", expected_ids=[3, 60])
 
 
 def test_degenerate_quads_are_rejected() -> None:
     square = np.array([[0, 0], [30, 0], [30, 30], [0, 30]], float)
-    assert aruco.quad_problem(square, 8, 0.2) == ""
-    assert "small" in aruco.quad_problem(square / 10, 8, 0.2)
-    assert "oblique" in aruco.quad_problem(square * np.array([1, 0.1]) * 5, 8, 0.2)
+    assert quad_problem(square, 8, 0.2) == ""
+    assert "small" in quad_problem(square / 10, 8, 0.2)
+    assert "oblique" in quad_problem(square * np.array([1, 0.1]) * 5, 8, 0.2)
     bowtie = square[[0, 2, 1, 3]]
-    assert aruco.quad_problem(bowtie, 8, 0.2) != ""
+    assert quad_problem(bowtie, 8, 0.2) != ""
 
 
 def test_detection_corners_are_subpixel_and_unexpected_ids_rejected() -> None:
@@ -142,7 +147,7 @@ def test_detection_corners_are_subpixel_and_unexpected_ids_rejected() -> None:
     poses = orbit(3, seed=3)
     images = render_frames(centres, poses)
     truth = truth_corners(centres)
-    det = aruco.MarkerDetector("DICT_4X4_50", expected_ids=range(10))
+    det = MarkerDetector("DICT_4X4_50", expected_ids=range(10))
     errs, plain_errs = [], []
     params = cv2.aruco.DetectorParameters()
     params.cornerRefinementMethod = cv2.aruco.CORNER_REFINE_SUBPIX
@@ -151,47 +156,47 @@ def test_detection_corners_are_subpixel_and_unexpected_ids_rejected() -> None:
         res = det.detect(img)
         assert {r["id"] for r in res.rejected} <= {10, 11}
         assert set(res.tags) <= set(range(10)) and len(res.tags) >= 8
-        T = aruco.pose_matrix(R, t)
+        T = pose_matrix(R, t)
         for i, c in res.tags.items():
-            errs.append(c - aruco.project(K, T, truth[i]))
+            errs.append(c - project(K, T, truth[i]))
         corners, ids, _ = plain.detectMarkers(img)
         for c, i in zip(corners, ids.ravel(), strict=True):
-            plain_errs.append(c.reshape(4, 2) - aruco.project(K, T, truth[int(i)]))
+            plain_errs.append(c.reshape(4, 2) - project(K, T, truth[int(i)]))
     # edge-line refinement removes the inward bias of OpenCV's corner refinement
-    assert aruco.rms(np.array(errs)) < 0.08
-    assert aruco.rms(np.array(errs)) < 0.5 * aruco.rms(np.array(plain_errs))
+    assert rms(np.array(errs)) < 0.08
+    assert rms(np.array(errs)) < 0.5 * rms(np.array(plain_errs))
 
 
 def test_ippe_returns_both_solutions_best_first() -> None:
     R, t = look_at(np.array([0.0, -150.0, 250.0]), np.zeros(3))
-    T = aruco.pose_matrix(R, t)
-    uv = aruco.project(K, T, aruco.square_points(SIZE))
-    cands = aruco.tag_pose_candidates(uv, K, SIZE)
+    T = pose_matrix(R, t)
+    uv = project(K, T, square_points(SIZE))
+    cands = tag_pose_candidates(uv, K, SIZE)
     assert len(cands) == 2
     assert cands[0][1] <= cands[1][1]
     assert np.allclose(cands[0][0], T, atol=1e-6)
 
 
 def test_single_ambiguous_tag_is_not_registered() -> None:
-    m = aruco.MarkerMap(SIZE, {0: np.eye(4), 1: aruco.pose_matrix(np.eye(3), [40.0, 0.0, 0.0])}, {})
+    m = MarkerMap(SIZE, {0: np.eye(4), 1: pose_matrix(np.eye(3), [40.0, 0.0, 0.0])}, {})
     R, t = look_at(np.array([0.0, 0.0, 900.0]), np.zeros(3), up=(0.0, 1.0, 0.0))
-    T = aruco.pose_matrix(R, t)
-    frontal = {0: aruco.project(K, T, m.tag_corners(0))}  # far and frontal: the IPPE flip fits too
-    assert aruco._camera_from_map(frontal, m, K) is None
-    both = {i: aruco.project(K, T, m.tag_corners(i)) for i in (0, 1)}
-    T_est = aruco._camera_from_map(both, m, K)
+    T = pose_matrix(R, t)
+    frontal = {0: project(K, T, m.tag_corners(0))}  # far and frontal: the IPPE flip fits too
+    assert _camera_from_map(frontal, m, K) is None
+    both = {i: project(K, T, m.tag_corners(i)) for i in (0, 1)}
+    T_est = _camera_from_map(both, m, K)
     assert T_est is not None and np.allclose(T_est, T, atol=1e-4)
 
 
 def test_marker_frame_definition() -> None:
     centres = ring([4, 7, 9, 12, 20], radius=50.0, phase=0.3)
     rng = np.random.default_rng(5)
-    G = aruco.pose_matrix(Rotation.random(random_state=rng).as_matrix(), rng.uniform(-100, 100, 3))
-    tags = {i: G @ aruco.pose_matrix(np.eye(3), [x + 5.0, y - 3.0, 0.0]) for i, (x, y) in centres.items()}
+    G = pose_matrix(Rotation.random(random_state=rng).as_matrix(), rng.uniform(-100, 100, 3))
+    tags = {i: G @ pose_matrix(np.eye(3), [x + 5.0, y - 3.0, 0.0]) for i, (x, y) in centres.items()}
     R, t = look_at(np.array([0.0, 0.0, 300.0]), np.zeros(3))
-    cams = {"a": aruco.pose_matrix(R, t) @ aruco.invert(G)}
-    m = aruco.MarkerMap(SIZE, tags, cams)
-    w = m.transformed(aruco.marker_frame(m))
+    cams = {"a": pose_matrix(R, t) @ invert(G)}
+    m = MarkerMap(SIZE, tags, cams)
+    w = m.transformed(marker_frame(m))
     C = np.stack([w.tag_centre(i) for i in centres])
     assert np.allclose(C.mean(0), 0, atol=1e-9)
     assert np.allclose(C[:, 2], 0, atol=1e-9)
@@ -208,7 +213,7 @@ def test_marker_frame_definition() -> None:
 def test_tag_groups() -> None:
     obs = {"a": {1: np.zeros((4, 2)), 2: np.zeros((4, 2))}, "b": {2: np.zeros((4, 2)), 3: np.zeros((4, 2))},
            "c": {7: np.zeros((4, 2)), 8: np.zeros((4, 2))}}
-    assert aruco.tag_groups(obs) == [[1, 2, 3], [7, 8]]
+    assert tag_groups(obs) == [[1, 2, 3], [7, 8]]
 
 
 # ---------------------------------------------------------------------------- the stage
@@ -283,7 +288,7 @@ def test_stage_maps_tags_that_are_not_coplanar(tmp_path: Path) -> None:
         axis *= np.deg2rad(rng.uniform(2.0, 6.0)) / np.linalg.norm(axis)
         R_i = Rotation.from_rotvec(axis).as_matrix()
         tag_poses[i] = (R_i, np.array([x, y, rng.uniform(0.0, 4.0)]))
-    truth = {i: aruco.square_points(SIZE) @ R_i.T + t_i for i, (R_i, t_i) in tag_poses.items()}
+    truth = {i: square_points(SIZE) @ R_i.T + t_i for i, (R_i, t_i) in tag_poses.items()}
     base_tex, base_A = plane_texture(marker_base("DICT_4X4_50", {}, SIZE, 180.0), 8.0)
     # each tag on its own 28 mm page (neighbours are 31 mm apart: the pages must not overlap)
     tags = {i: plane_texture(marker_base("DICT_4X4_50", {i: (0.0, 0.0)}, SIZE, 1.4 * SIZE), 8.0)
@@ -447,17 +452,17 @@ def test_border_dilation_measures_the_tone_curve_shift(method: str) -> None:
     # the linear edge profile is at 21.4 %, 0.79 sigma into the black
     sigma = 1.0
     expected = sigma * float(norm.ppf(0.2140))
-    det = aruco.MarkerDetector("DICT_4X4_50", correct_dilation=True, inner_edge=method)
+    det = MarkerDetector("DICT_4X4_50", correct_dilation=True, inner_edge=method)
     found = []
     for tag_id, angle in [(3, 7.0), (11, 21.0), (23, -13.0)]:
         img, outer = _blurred_marker(tag_id, 9.0, sigma, angle)
-        raw = aruco.MarkerDetector("DICT_4X4_50").detect(img).tags[tag_id]
-        refined = aruco.refine_corners(img, raw, 6, black=det._cells(tag_id), inner_edge=method)
+        raw = MarkerDetector("DICT_4X4_50").detect(img).tags[tag_id]
+        refined = refine_corners(img, raw, 6, black=det._cells(tag_id), inner_edge=method)
         assert refined is not None and refined[2] is not None
         delta = refined[2]
-        corrected = aruco.remove_dilation({tag_id: refined[0]}, delta)[tag_id]
+        corrected = remove_dilation({tag_id: refined[0]}, delta)[tag_id]
         # the uncorrected corners: the black square looks smaller by about 0.79 sigma a side
-        shrink = float(np.mean(np.sum((raw - outer) * aruco._edge_offsets(outer[None])[0], axis=1)) / 2)
+        shrink = float(np.mean(np.sum((raw - outer) * _edge_offsets(outer[None])[0], axis=1)) / 2)
         # (the pixel's own area adds to the blur)
         assert shrink == pytest.approx(expected, abs=0.1)
         found.append((delta, shrink, float(np.max(np.linalg.norm(corrected - outer, axis=1)))))
@@ -478,8 +483,8 @@ def test_blurred_markers_are_found_and_keep_their_size(cell_px: float, sigma_px:
     Before: the detector dropped a third of them (bits read too near the blurred cell
     edges), the corner refinement rejected the ones whose detected outline sat half a cell
     inside, and edge windows capped at 4 px left the 2 px blur 0.3-0.4 % small."""
-    det = aruco.MarkerDetector("DICT_4X4_50", correct_dilation=True, dilation_per_tag=True)
-    plain = aruco.MarkerDetector("DICT_4X4_50")
+    det = MarkerDetector("DICT_4X4_50", correct_dilation=True, dilation_per_tag=True)
+    plain = MarkerDetector("DICT_4X4_50")
     errors, raw_errors = [], []
     for tag_id, angle in [(3, 7.0), (11, 21.0), (23, -13.0)]:
         img, outer = _blurred_marker(tag_id, cell_px, sigma_px, angle)
@@ -488,7 +493,7 @@ def test_blurred_markers_are_found_and_keep_their_size(cell_px: float, sigma_px:
         found = det.detect(image)
         assert set(found.tags) == {tag_id, tag_id + 1}, found.rejected
         side = float(np.mean(np.linalg.norm(outer - np.roll(outer, -1, axis=0), axis=1)))
-        o = aruco._edge_offsets(outer[None])[0]
+        o = _edge_offsets(outer[None])[0]
         for corners, out in ((found.tags[tag_id], errors), (plain.detect(image).tags[tag_id], raw_errors)):
             out.append(200.0 * float(np.sum((corners - outer) * o) / np.sum(o * o)) / side)
     print(f"cell {cell_px} px, blur {sigma_px} px: size {np.round(errors, 3)} % "
@@ -501,13 +506,13 @@ def test_common_level_locates_the_outline_as_well() -> None:
     """``common_level`` (one grey level per side for the outer and the border's inner
     edges) gives the same outline as the per-profile levels on cleanly blurred markers
     (measured: within 0.02 % of their size, 9 px cells under 1.2 px)."""
-    det = aruco.MarkerDetector("DICT_4X4_50", correct_dilation=True, common_level=True)
+    det = MarkerDetector("DICT_4X4_50", correct_dilation=True, common_level=True)
     for tag_id, angle in [(3, 7.0), (11, 21.0)]:
         img, outer = _blurred_marker(tag_id, 9.0, 1.2, angle)
         other, _ = _blurred_marker(tag_id + 1, 9.0, 1.2, -angle)
         found = det.detect(np.hstack([img, other]))
         side = float(np.mean(np.linalg.norm(outer - np.roll(outer, -1, axis=0), axis=1)))
-        o = aruco._edge_offsets(outer[None])[0]
+        o = _edge_offsets(outer[None])[0]
         size_error = 200.0 * float(np.sum((found.tags[tag_id] - outer) * o) / np.sum(o * o)) / side
         assert abs(size_error) < 0.05
         assert float(np.max(np.linalg.norm(found.tags[tag_id] - outer, axis=1))) < 0.05
@@ -523,7 +528,7 @@ def test_dilation_per_tag_follows_each_markers_own_blur() -> None:
     truth = {3: sharp_outer, 23: soft_outer + np.array([sharp.shape[1], 0.0])}
     worst = {}
     for per_tag in (False, True):
-        det = aruco.MarkerDetector("DICT_4X4_50", correct_dilation=True, dilation_per_tag=per_tag)
+        det = MarkerDetector("DICT_4X4_50", correct_dilation=True, dilation_per_tag=per_tag)
         result = det.detect(img)
         assert set(result.tags) == {3, 23} and result.dilation_px is not None
         worst[per_tag] = max(float(np.max(np.linalg.norm(result.tags[i] - truth[i], axis=1)))

@@ -19,7 +19,7 @@ from scipy.spatial.transform import Rotation
 
 from limbscan.config import MarkersConfig, PipelineConfig, load_preset
 from limbscan.fileio import read_json, write_json
-from limbscan.inputs import ScanInput, inspect_folder
+from limbscan.inputs import InputFolder, ScanInput, inspect_folder
 from limbscan.runner import STAGES, Stage, run_pipeline
 from limbscan.scanfolder import ScanFolder
 
@@ -27,8 +27,8 @@ from limbscan.scanfolder import ScanFolder
 @pytest.mark.slow
 def test_markers_on_synth_scan(synth_scan: Callable[..., Path], tmp_path: Path) -> None:
     folder = synth_scan("tt-conical", "ci", 0)
-    truth_m = read_json(folder / "ground_truth" / "markers.json")
-    truth_c = {f["index"]: f for f in read_json(folder / "ground_truth" / "cameras.json")["frames"]}
+    truth_m = InputFolder(folder).load_truth_markers()
+    truth_c = {f["index"]: f for f in InputFolder(folder).load_truth_cameras()["frames"]}
     wanted = {i for i in truth_c if i % 5 == 0}
     images: dict[int, np.ndarray] = {}
     with av.open(str(folder / "video.mp4")) as c:
@@ -107,7 +107,7 @@ def test_marker_frames_sharpen_the_map(synth_scan: Callable[..., Path], tmp_path
     import dataclasses
 
     folder = synth_scan("tt-conical", "ci", 0)
-    truth = read_json(folder / "ground_truth" / "markers.json")
+    truth = InputFolder(folder).load_truth_markers()
     scan_input = inspect_folder(folder)
     ci = load_preset("ci")
     assert ci.frames.marker_frames > 0

@@ -12,29 +12,27 @@ import pytest
 from limbscan.cli import main
 from limbscan.config import MasksConfig
 from limbscan.errors import InputError, MissingToolError
-from limbscan.segmentation import (
+from limbscan.masks.export import export_masks_colmap, export_masks_openmvs
+from limbscan.masks.grabcut import add_base_sides, drop_floating, segment_frame
+from limbscan.masks.hull import hull_consistent
+from limbscan.masks.onnx import OnnxSegmenter, model_path, models_dir
+from limbscan.masks.prior import (
     MarkerPrior,
-    OnnxSegmenter,
-    add_base_sides,
     aruco_detector,
     detect_markers,
-    drop_floating,
-    hull_consistent,
     map_prior,
     marker_prior,
-    mask_iou,
-    model_path,
-    models_dir,
-    segment_frame,
 )
-from limbscan.stages.masks import export_masks_colmap, export_masks_openmvs, flag_outliers
-from limbscan.testscene import (
+from limbscan.masks.quality import flag_outliers, mask_iou
+from limbscan.pipeline import run_scan
+from limbscan.synth.cameras import look_at
+from limbscan.synth.scenes.drawn import (
     Scene,
     SceneRenderer,
     camera_yaml_text,
-    look_at,
     marker_centres,
     orbit,
+    orbit_centre,
     scan_yaml_text,
     write_video,
 )
@@ -139,7 +137,7 @@ K_TOY = np.array([[600.0, 0.0, 320.0], [0.0, 600.0, 240.0], [0.0, 0.0, 1.0]])
 
 def _toy_prior(elevation_deg: float = 25.0) -> MarkerPrior:
     """A prior with only the base frame: a camera 700 mm from the base centre."""
-    R, t = look_at(30.0, elevation_deg, 700.0, target=(0.0, 0.0, 0.0))
+    R, t = look_at(orbit_centre(30.0, elevation_deg, 700.0, target=(0.0, 0.0, 0.0)), np.zeros(3))
     prior = MarkerPrior(0, np.zeros((0, 2), np.int32), foot_radius=400.0)
     prior.plane = (K_TOY, t.astype(np.float64), R.astype(np.float64))  # base axes, camera frame
     return prior
@@ -337,7 +335,7 @@ def frames_done(tmp_path_factory: pytest.TempPathFactory,
     frames = [img for img, _ in views[:3] for _ in range(4)]
     write_video(folder / "video.mp4", frames, 12.0, (SCENE.width, SCENE.height))
     work = root / "work"
-    assert main(["run", str(folder), "--work", str(work), "--to", "frames"]) == 0
+    run_scan(folder, work, to="frames")
     return folder, work
 
 
@@ -357,14 +355,13 @@ def test_stage_with_plugged_in_model(frames_done: tuple[Path, Path], tmp_path: P
     model = _tiny_model(tmp_path / "tiny.onnx", [1, 3, 64, 64])
     cfg = tmp_path / "c.yaml"
     cfg.write_text(f"masks:\n  model: {model}\n  refine: none\n")
-    assert main(["run", str(folder), "--work", str(work), "--to", "masks", "--config",
-                 str(cfg)]) == 0
-    report = json.loads((work / "02_masks" / "report.json").read_text())
+    scan = run_scan(folder, work, config=cfg, to="masks").folder
+    report = json.loads(scan.masks_report.read_text())
     assert report["model"] == str(model) and report["input_size"] == [64, 64]
-    frames = sorted(p.name for p in (work / "01_frames" / "images").glob("*.png"))
-    masks = sorted(p.name for p in (work / "02_masks" / "masks").glob("*.png"))
+    frames = sorted(p.name for p in scan.frames_dir.glob("*.png"))
+    masks = sorted(p.name for p in scan.masks_dir.glob("*.png"))
     assert masks == frames and len(masks) == 3
-    assert (work / "02_masks" / "contact_sheet.jpg").stat().st_size > 1000
+    assert scan.masks_contact_sheet.stat().st_size > 1000
 
 
 def test_stage_grabcut_end_to_end(frames_done: tuple[Path, Path], tmp_path: Path,
@@ -372,13 +369,12 @@ def test_stage_grabcut_end_to_end(frames_done: tuple[Path, Path], tmp_path: Path
     folder, work = frames_done
     cfg = tmp_path / "c.yaml"
     cfg.write_text("masks:\n  backend: grabcut\n")
-    assert main(["run", str(folder), "--work", str(work), "--to", "masks", "--config",
-                 str(cfg)]) == 0
-    report = json.loads((work / "02_masks" / "report.json").read_text())
+    scan = run_scan(folder, work, config=cfg, to="masks").folder
+    report = json.loads(scan.masks_report.read_text())
     assert report["backend"] == "grabcut" and report["frames"] == 3
     for rec in report["per_frame"]:
         i = int(rec["frame"][6:12])
-        mask = cv2.imread(str(work / "02_masks" / "masks" / rec["frame"]), cv2.IMREAD_GRAYSCALE)
+        mask = cv2.imread(str(scan.mask_path(rec["frame"])), cv2.IMREAD_GRAYSCALE)
         assert mask is not None
         assert mask_iou(mask, views[i // 4][1]) >= 0.93, rec
         assert rec["markers"] >= 4 and 0.05 < rec["foreground_fraction"] < 0.6
@@ -393,13 +389,13 @@ def test_stage_grabcut_end_to_end(frames_done: tuple[Path, Path], tmp_path: Path
 @needs_u2netp
 def test_synth_ci_scan_iou(synth_scan) -> None:
     """Masks of the real `limbscan synth` ci scan against its ground-truth object masks."""
-    from limbscan.inputs import inspect_folder
-    from limbscan.video import probe_video, stream_frames
+    from limbscan.frames.video import probe_video, stream_frames
+    from limbscan.inputs import InputFolder, inspect_folder
 
     folder = synth_scan("tt-conical", "ci", 0)
     si = inspect_folder(folder)
-    gt_dir = folder / "ground_truth" / "masks" / "object"
-    cams = json.loads((folder / "ground_truth" / "cameras.json").read_text())
+    gt_dir = InputFolder(folder).truth_masks_dir("object")
+    cams = InputFolder(folder).load_truth_cameras()
     sharp = {f["index"] for f in cams["frames"] if not f.get("blurred", False)}
     idx = [int(p.stem[6:]) for p in sorted(gt_dir.glob("frame_*.png"))]
     idx = [i for i in idx if i in sharp][::8][:5]

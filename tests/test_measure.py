@@ -19,16 +19,10 @@ from scipy import integrate
 from limbscan.cli import main
 from limbscan.errors import InputError
 from limbscan.inputs import RoiSpec
-from limbscan.measurement import (
-    Measurements,
-    cut_roi,
-    cut_roi_axial,
-    limb_frame,
-    load_mesh,
-    measure_mesh,
-    slice_heights,
-    slice_perimeters,
-)
+from limbscan.measure.figures import Measurements, measure_mesh, slice_heights, slice_perimeters
+from limbscan.measure.frame import limb_frame
+from limbscan.measure.roi import cut_roi, cut_roi_axial
+from limbscan.meshio import load_mesh
 
 N = 512  # polygon sides: circle vs polygon perimeter differs by 6e-6, area by 2.5e-5
 

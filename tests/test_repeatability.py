@@ -68,7 +68,7 @@ def test_all_noisy_pooled_sd_is_sqrt2_sigma(sphere: trimesh.Trimesh) -> None:
 def test_surface_figures_stay_inside_the_roi(sphere: trimesh.Trimesh) -> None:
     """Repeats noisy only low on the limb (below the ROI's cut): with the ROI their noise
     does not count (the per-vertex SD there is NaN); over the whole mesh it does."""
-    from limbscan.measurement import RoiSpec
+    from limbscan.inputs import RoiSpec
     from limbscan.validation.accuracy import CompareOptions
     from limbscan.validation.repeatability import repeatability
 
@@ -93,7 +93,7 @@ def test_surface_figures_stay_inside_the_roi(sphere: trimesh.Trimesh) -> None:
 def test_open_medoid_keeps_the_roi(sphere: trimesh.Trimesh) -> None:
     """An open mesh (a hole low on the limb) still gets its ROI: the cut is placed without
     closing the mesh (the cut-and-cap route fell back to the whole mesh)."""
-    from limbscan.measurement import RoiSpec
+    from limbscan.inputs import RoiSpec
     from limbscan.validation.accuracy import CompareOptions
     from limbscan.validation.repeatability import repeatability
 

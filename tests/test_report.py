@@ -33,10 +33,9 @@ def _fake_run(tmp_path: Path) -> ScanFolder:
     write_json(scan.timings_file, {"stages": {"frames": {"status": "ran", "seconds": 3.0, "peak_mb": 200},
                                               "masks": {"status": "ran", "seconds": 5.0, "peak_mb": 300}},
                                    "total_seconds": 8.0, "peak_mb": 300})
-    markers = scan.final_stage_dir("markers")
-    markers.mkdir(parents=True)
-    write_json(markers / "report.json", {"rms_px": 1.7, "frames_used": 38,
-                                         "marker_frames": {"found": 93, "used": 91}, "warnings": [
+    scan.final_stage_dir("markers").mkdir(parents=True)
+    write_json(scan.markers_report, {"rms_px": 1.7, "frames_used": 38,
+                                     "marker_frames": {"found": 93, "used": 91}, "warnings": [
         {"message": "tag <7> seen in 2 frames", "advice": "film the base all around"}]})
     return scan
 

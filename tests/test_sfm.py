@@ -1,6 +1,6 @@
 """Stage D `sfm`: end-to-end accuracy on a rendered scene, retry path, error paths, helpers.
 
-The scene (tests/test_sfm_scene.py) is rendered once per session: 20 frames at
+The scene (:mod:`limbscan.synth.scenes.raycast`) is rendered once per session: 20 frames at
 480x270 on two rings around a textured limb on a textured base, with marker-map
 poses perturbed by ~0.3 mm / 0.05 deg like a real marker map.
 """
@@ -18,15 +18,17 @@ import numpy as np
 import pycolmap
 import pytest
 
-from limbscan import colmap_sfm as cs
 from limbscan.config import PipelineConfig, overlay
 from limbscan.errors import ConfigError, StageError
 from limbscan.inputs import CameraIntrinsics, inspect_folder
-from limbscan.markerfiles import MarkerPose, load_marker_poses
+from limbscan.records import MarkerPose
 from limbscan.runner import STAGES, Stage, read_done, run_pipeline
 from limbscan.scanfolder import STAGE_FOLDERS, ScanFolder
+from limbscan.sfm.features import extract_features
+from limbscan.sfm.images import prepare_images, sift_images
+from limbscan.sfm.matching import filter_matches_by_poses, pose_pairs
 from limbscan.stages.sfm import reconstruct_sparse
-from test_sfm_scene import (
+from limbscan.synth.scenes.raycast import (
     CX,
     CY,
     FX,
@@ -39,6 +41,7 @@ from test_sfm_scene import (
     ring_cameras,
     write_scan,
 )
+from limbscan.validation.sfm_truth import ground_truth_errors, load_truth_centres
 
 FAST = {"max_image_size": 480, "max_num_features": 2048}
 
@@ -135,8 +138,8 @@ def test_sfm_end_to_end_metric_accuracy(rendered: Path, tmp_path: Path) -> None:
     # the marker-pose check keeps matches consistent with the poses, drops a wrong frame's
     db_copy = tmp_path / "check.db"
     shutil.copy(scan.sfm_database, db_copy)
-    poses = load_marker_poses(scan.marker_cameras)
-    stats = cs.filter_matches_by_poses(db_copy, poses, 4.0)
+    poses = scan.load_marker_poses()
+    stats = filter_matches_by_poses(db_copy, poses, 4.0)
     assert stats["pairs_checked"] >= 40
     assert stats["pairs_removed"] <= 0.1 * stats["pairs_checked"]
     assert stats["matches_removed"] < 0.05 * stats["matches_checked"]
@@ -155,12 +158,12 @@ def test_sfm_end_to_end_metric_accuracy(rendered: Path, tmp_path: Path) -> None:
     before = inliers_of_bad()
     turn = cv2.Rodrigues(np.radians([8.0, 8.0, 0.0]))[0]
     poses[bad] = MarkerPose(turn @ poses[bad].R, poses[bad].t)
-    stats = cs.filter_matches_by_poses(db_copy, poses, 4.0)
+    stats = filter_matches_by_poses(db_copy, poses, 4.0)
     assert stats["pairs_removed"] >= 1
     assert inliers_of_bad() < 0.5 * before  # most of the wrong frame's matches are gone
 
-    errors = cs.ground_truth_errors(rec, cs.load_truth_centres(rendered / "truth.json"),
-                                    rendered / "limb.ply")
+    errors = ground_truth_errors(rec, load_truth_centres(rendered / "truth.json"),
+                                 rendered / "limb.ply")
     assert errors["frames_compared"] == 20
     assert errors["centre_error_median_mm"] <= 0.3
     assert errors["centre_error_max_mm"] <= 1.5
@@ -183,8 +186,8 @@ def test_marker_pose_mapper_triangulates_from_the_marker_map(rendered: Path, tmp
     assert "map_incremental_s" not in rep["timings_s"]
     assert rep["marker_adjustment"]["corner_points"] >= 40
     rec = pycolmap.Reconstruction(scan.sfm_model_dir)
-    errors = cs.ground_truth_errors(rec, cs.load_truth_centres(rendered / "truth.json"),
-                                    rendered / "limb.ply")
+    errors = ground_truth_errors(rec, load_truth_centres(rendered / "truth.json"),
+                                 rendered / "limb.ply")
     assert errors["centre_error_median_mm"] <= 0.3
     assert errors["centre_error_max_mm"] <= 1.5
     assert errors["scale_error_pct"] <= 0.05
@@ -261,7 +264,7 @@ def test_a_frame_far_from_its_marker_pose_is_dropped_and_cross_checked(rendered:
     assert rep["alignment"]["residual_max_mm"] < 10.0
     # the other frames are held at their marker-map poses; the wrong one is not
     rec = pycolmap.Reconstruction(scan.sfm_model_dir)
-    poses = load_marker_poses(scan.marker_cameras)
+    poses = scan.load_marker_poses()
     assert rep["anchor"]["frames_fixed"] >= 18
     # its features do not reproject at the wrong marker pose: it is not held there
     assert bad not in rep["anchor"]["frames_explained_by_marker_pose"]
@@ -290,7 +293,7 @@ def test_pose_pairs_follow_view_overlap() -> None:
     cams = ring_cameras(n_per_ring=12, elevations_deg=(30.0,))
     poses = {f"f{i:02d}": MarkerPose(R, t) for i, (R, t) in enumerate(cams)}
     names = [*sorted(poses), "nopose"]
-    pairs = cs.pose_pairs(names, poses, neighbours=4, max_angle_deg=70.0)
+    pairs = pose_pairs(names, poses, neighbours=4, max_angle_deg=70.0)
     assert all(a < b for a, b in pairs) and len(set(pairs)) == len(pairs)
     ring_gap = {min(abs(int(a[1:]) - int(b[1:])), 12 - abs(int(a[1:]) - int(b[1:])))
                 for a, b in pairs if "nopose" not in (a, b)}
@@ -310,8 +313,8 @@ def test_prepare_images_undistorts_frames_and_masks(tmp_path: Path) -> None:
     (tmp_path / "in").mkdir()
     cv2.imwrite(str(tmp_path / "in" / "frame_000000.png"), img)
     cv2.imwrite(str(tmp_path / "in" / "mask.png"), img)
-    pinhole = cs.prepare_images([tmp_path / "in" / "frame_000000.png"], [tmp_path / "in" / "mask.png"],
-                                cam, tmp_path / "images", tmp_path / "masks")
+    pinhole = prepare_images([tmp_path / "in" / "frame_000000.png"], [tmp_path / "in" / "mask.png"],
+                             cam, tmp_path / "images", tmp_path / "masks")
     assert pinhole.model == "PINHOLE" and not pinhole.has_distortion
     und = np.asarray(cv2.imread(str(tmp_path / "images" / "frame_000000.png"),
                                 cv2.IMREAD_GRAYSCALE))
@@ -329,7 +332,7 @@ def test_prepare_images_links_undistorted_frames(tmp_path: Path) -> None:
     src = tmp_path / "in" / "frame_000003.png"
     cv2.imwrite(str(src), np.full((8, 8), 7, np.uint8))
     cam = CameraIntrinsics("PINHOLE", 8, 8, 10.0, 10.0, 3.5, 3.5)
-    cs.prepare_images([src], [src], cam, tmp_path / "images", tmp_path / "masks")
+    prepare_images([src], [src], cam, tmp_path / "images", tmp_path / "masks")
     assert (tmp_path / "images" / src.name).read_bytes() == src.read_bytes()
 
 
@@ -347,7 +350,7 @@ def test_blank_background_keeps_the_keypoints_inside_the_mask(tmp_path: Path) ->
     name = "frame_000000.png"
     cv2.imwrite(str(tmp_path / "images" / name), img)
     cv2.imwrite(str(tmp_path / "masks" / name), mask)
-    cs.sift_images(tmp_path / "images", tmp_path / "masks", [name], tmp_path / "blank", 16, 0.0, 2)
+    sift_images(tmp_path / "images", tmp_path / "masks", [name], tmp_path / "blank", 16, 0.0, 2)
     out = np.asarray(cv2.imread(str(tmp_path / "blank" / name), cv2.IMREAD_GRAYSCALE))
     r = np.hypot(*np.meshgrid(np.arange(640) - 320, np.arange(480) - 240))
     assert np.array_equal(out[r <= 135], img[r <= 135])
@@ -359,7 +362,7 @@ def test_blank_background_keeps_the_keypoints_inside_the_mask(tmp_path: Path) ->
         masks.mkdir()
         cv2.imwrite(str(masks / f"{name}.png"), mask)
         cam = CameraIntrinsics("PINHOLE", 640, 480, 500.0, 500.0, 319.5, 239.5)
-        cs.extract_features(db, tmp_path / folder, [name], masks, cam, 640, 8192, 1, first_octave=0)
+        extract_features(db, tmp_path / folder, [name], masks, cam, 640, 8192, 1, first_octave=0)
         with pycolmap.Database.open(db) as database:
             return np.asarray(database.read_keypoints(1))[:, :2]
 
@@ -384,13 +387,13 @@ def test_sift_clahe_finds_keypoints_on_dark_low_contrast_skin(tmp_path: Path) ->
     cv2.imwrite(str(tmp_path / "images" / name), img)
     cv2.imwrite(str(tmp_path / "masks" / name), mask)
     cv2.imwrite(str(tmp_path / "colmap_masks" / f"{name}.png"), mask)
-    cs.sift_images(tmp_path / "images", tmp_path / "masks", [name], tmp_path / "clahe", -1, 2.0, 1)
+    sift_images(tmp_path / "images", tmp_path / "masks", [name], tmp_path / "clahe", -1, 2.0, 1)
     assert cv2.imread(str(tmp_path / "clahe" / name), cv2.IMREAD_UNCHANGED).ndim == 2
     cam = CameraIntrinsics("PINHOLE", 640, 480, 500.0, 500.0, 319.5, 239.5)
 
     def count(folder: str) -> int:
         db = tmp_path / f"{folder}.db"
-        cs.extract_features(db, tmp_path / folder, [name], tmp_path / "colmap_masks", cam, 640, 8192, 1)
+        extract_features(db, tmp_path / folder, [name], tmp_path / "colmap_masks", cam, 640, 8192, 1)
         with pycolmap.Database.open(db) as database:
             return len(database.read_keypoints(1))
 
@@ -407,8 +410,8 @@ def test_keypoint_refinement_brings_limb_points_to_the_surface(rendered: Path, t
         scan = copy_scan(rendered, tmp_path / str(refine))
         run_sfm(scan, config(refine_keypoints=refine))
         rec = pycolmap.Reconstruction(scan.sfm_model_dir)
-        errors = cs.ground_truth_errors(rec, cs.load_truth_centres(rendered / "truth.json"),
-                                        rendered / "limb.ply")
+        errors = ground_truth_errors(rec, load_truth_centres(rendered / "truth.json"),
+                                     rendered / "limb.ply")
         medians[refine] = errors["limb_point_distance_median_mm"]
         rep = report(scan)["keypoint_refinement"]
         if refine:

@@ -20,10 +20,11 @@ from limbscan.config import PipelineConfig, SmoothConfig
 from limbscan.errors import StageError
 from limbscan.fileio import atomic_path, read_json
 from limbscan.inputs import CameraIntrinsics, RoiSpec, ScanInfo, ScanInput
-from limbscan.measurement import load_mesh, measure_mesh
+from limbscan.measure.figures import measure_mesh
+from limbscan.meshio import load_mesh
 from limbscan.runner import STAGES, Stage, run_pipeline
 from limbscan.scanfolder import ScanFolder
-from limbscan.smoothing import smooth_limb
+from limbscan.smooth.mesh import smooth_limb
 
 CAMERA = "model: PINHOLE\nwidth: 640\nheight: 480\nfx: 500.0\nfy: 500.0\ncx: 319.5\ncy: 239.5\n"
 
@@ -114,7 +115,7 @@ def test_refining_first_makes_the_shrinkage_negligible() -> None:
     dv_fine = 1 - measure_mesh(fine, roi, 6).volume_ml / before.volume_ml
     assert dv_coarse > 0.05  # 20 iterations on 3 mm edges at r ~ 20 mm: big shrinkage
     assert abs(dv_fine) < dv_coarse / 8
-    from limbscan.measurement import slice_perimeters
+    from limbscan.measure.figures import slice_perimeters
 
     pc = slice_perimeters(coarse, heights)
     pf = slice_perimeters(fine, heights)
@@ -165,7 +166,7 @@ def test_restoration_undoes_the_shrinkage_but_keeps_the_noise_removed() -> None:
 def test_distal_end_ignores_a_stray_tip_vertex() -> None:
     """The distal end is where the fitted section area reaches zero, not the highest
     vertex: a spike of one vertex at the tip does not move the ROI or its slices."""
-    from limbscan.measurement import distal_height
+    from limbscan.measure.roi import distal_height
 
     limb = revolved_limb(n_phi=96, dz=1.0)
     tip = int(np.argmax(limb.vertices[:, 2]))

@@ -5,6 +5,7 @@ from __future__ import annotations
 import csv
 import json
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -14,7 +15,9 @@ from scipy import stats
 
 from limbscan.cli import main
 from limbscan.errors import InputError
-from limbscan.validation.study import load_table
+from limbscan.inputs import RoiSpec
+from limbscan.validation.accuracy import CompareOptions
+from limbscan.validation.study import load_table, run_study
 
 SCALES = {"video": (1.001, 0.03), "photo": (0.995, 0.08)}
 
@@ -71,10 +74,15 @@ def _read_csv(path: Path) -> list[dict[str, str]]:
         return list(csv.DictReader(f))
 
 
-def test_study_tables_bias_and_anova(study: Path, capsys: pytest.CaptureFixture[str]) -> None:
+def _study(table: Path, out: Path, roi: RoiSpec | None = None) -> dict[str, Any]:
+    """The study of ``table`` into ``out``, the meshes already in their reference's frame."""
+    return run_study(load_table(table), out, CompareOptions(align=False, roi=roi or RoiSpec()))
+
+
+def test_study_tables_bias_and_anova(study: Path) -> None:
     out = study / "out"
-    assert main(["study", str(study / "study.csv"), "--out", str(out), "--no-align"]) == 0
-    assert "volume_error_pct" in capsys.readouterr().out
+    _study(study / "study.csv", out)
+    assert "volume_error_pct" in (out / "anova.md").read_text()
     for name in (
         "scans",
         "accuracy",
@@ -120,7 +128,7 @@ def test_study_tables_bias_and_anova(study: Path, capsys: pytest.CaptureFixture[
     # Rerun: compare results are reused (same inputs and options).
     cached = out / "compare" / "sphere-video-0.json"
     before = cached.stat().st_mtime_ns
-    assert main(["study", str(study / "study.csv"), "--out", str(out), "--no-align"]) == 0
+    _study(study / "study.csv", out)
     assert cached.stat().st_mtime_ns == before
 
 
@@ -210,7 +218,7 @@ def test_bad_scans_become_warnings(study: Path) -> None:
     table = study / "bad_scans.csv"
     table.write_text("\n".join(lines) + "\n")
     out = study / "out_bad"
-    assert main(["study", str(table), "--out", str(out), "--no-align"]) == 0
+    _study(table, out)
     summary = json.loads((out / "study.json").read_text())
     assert sorted(r["scan"] for r in summary["scans"]) == ["v0", "v1", "v2"]
     text = " ".join(summary["warnings"])
@@ -238,9 +246,9 @@ def test_study_surface_repeatability_inside_the_roi(tmp_path: Path) -> None:
         w = csv.DictWriter(f, fieldnames=list(rows[0]))
         w.writeheader()
         w.writerows(rows)
-    table = str(tmp_path / "study.csv")
-    assert main(["study", table, "--out", str(tmp_path / "roi"), "--no-align", "--roi-height", "50"]) == 0
-    assert main(["study", table, "--out", str(tmp_path / "whole"), "--no-align"]) == 0
+    table = tmp_path / "study.csv"
+    _study(table, tmp_path / "roi", RoiSpec(height_mm=50.0))
+    _study(table, tmp_path / "whole")
     roi = json.loads((tmp_path / "roi" / "study.json").read_text())["groups"][0]
     whole = json.loads((tmp_path / "whole" / "study.json").read_text())["groups"][0]
     assert roi["pooled_sd_mm"] < 0.02 < 0.3 < whole["pooled_sd_mm"]

@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import math
 from pathlib import Path
+from typing import Any
 
 import cv2
 import numpy as np
@@ -12,9 +13,10 @@ import pytest
 import trimesh
 
 from limbscan import cli
-from limbscan.inputs import inspect_folder
+from limbscan.inputs import InputFolder, inspect_folder
 from limbscan.synth import cameras as cm
 from limbscan.synth import markers_base as mb
+from limbscan.synth import synthesize
 from limbscan.synth.phantoms import PARAMETRIC, SHAPES, get_phantom, phantom_info
 from limbscan.synth.render import ID_BASE, ID_LIMB, Renderer, build_scene
 
@@ -211,9 +213,11 @@ def test_each_phantom_renders(name: str) -> None:
 
 # --- the command and the scan-folder contract -------------------------------------------------
 
-def _synth(out: Path, *extra: str) -> int:
-    return cli.main(["synth", "--phantom", "tt-cylindrical", "--preset", "ci", "--seed", "3",
-                     "--size", "320x180", "--duration", "0.5", "--out", str(out), *extra])
+def _synth(out: Path, seed: int = 3, **overrides: Any) -> InputFolder:
+    """A small ci scan of the cylindrical phantom (320x180, 0.5 s unless overridden)."""
+    synthesize("tt-cylindrical", out, preset="ci", seed=seed,
+               **{"width": 320, "height": 180, "duration_s": 0.5, **overrides})
+    return InputFolder(out)
 
 
 def _decode(video: Path) -> list[np.ndarray]:
@@ -225,15 +229,14 @@ def _decode(video: Path) -> list[np.ndarray]:
 
 def test_synth_command_writes_the_contract_and_is_deterministic(tmp_path: Path) -> None:
     a, b = tmp_path / "a", tmp_path / "b"
-    assert _synth(a, "--blur-fraction", "0.5") == 0
-    assert _synth(b, "--blur-fraction", "0.5") == 0
+    gt = _synth(a, blur_fraction=0.5)
+    _synth(b, blur_fraction=0.5)
     scan = inspect_folder(a)
     assert scan.kind == "video" and scan.media[0].name == "video.mp4"
     assert (scan.camera.width, scan.camera.height) == (320, 180)
     assert scan.info.markers.dictionary == "DICT_4X4_50" and scan.info.markers.size_mm == 20.0
     assert scan.info.limb == "TT"
-    gt = a / "ground_truth"
-    cams = json.loads((gt / "cameras.json").read_text())
+    cams = json.loads(gt.truth_cameras.read_text())
     assert (cams["width"], cams["height"]) == (320, 180)
     assert [f["index"] for f in cams["frames"]] == list(range(15))
     np.testing.assert_allclose(cams["frames"][0]["K"], scan.camera.K)
@@ -241,25 +244,25 @@ def test_synth_command_writes_the_contract_and_is_deterministic(tmp_path: Path) 
         R = np.array(f["R"])
         np.testing.assert_allclose(R @ R.T, np.eye(3), atol=1e-9)
         assert f["time_s"] == pytest.approx(f["index"] / 30.0)
-    markers = json.loads((gt / "markers.json").read_text())
+    markers = json.loads(gt.truth_markers.read_text())
     assert markers["dictionary"] == "DICT_4X4_50" and markers["size_mm"] == 20
     assert len(markers["markers"]) == 32
-    mesh = trimesh.load(gt / "limb.ply", force="mesh")
+    mesh = trimesh.load(gt.truth_mesh, force="mesh")
     assert mesh.is_watertight
-    info = json.loads((gt / "phantom.json").read_text())
+    info = json.loads(gt.truth_phantom.read_text())
     assert abs(mesh.volume / info["analytic_volume_mm3"] - 1) < 1e-3
-    masks = sorted(p.name for p in (gt / "masks" / "object").glob("frame_*.png"))
-    assert masks and masks == sorted(p.name for p in (gt / "masks" / "limb").glob("frame_*.png"))
+    masks = sorted(p.name for p in gt.truth_masks_dir("object").glob("frame_*.png"))
+    assert masks and masks == sorted(p.name for p in gt.truth_masks_dir("limb").glob("frame_*.png"))
     assert masks[0] == "frame_000000.png"
-    obj = cv2.imread(str(gt / "masks" / "object" / masks[0]), cv2.IMREAD_GRAYSCALE)
-    limb = cv2.imread(str(gt / "masks" / "limb" / masks[0]), cv2.IMREAD_GRAYSCALE)
+    obj = cv2.imread(str(gt.truth_masks_dir("object") / masks[0]), cv2.IMREAD_GRAYSCALE)
+    limb = cv2.imread(str(gt.truth_masks_dir("limb") / masks[0]), cv2.IMREAD_GRAYSCALE)
     assert obj.shape == (180, 320) and set(np.unique(obj)) <= {0, 255}
     assert np.all(obj[limb > 0] == 255) and (obj > limb).any() and limb.any()
     # same seed: identical ground truth and identical frames
-    for rel in ("ground_truth/cameras.json", "ground_truth/markers.json", "ground_truth/limb.ply",
-                "ground_truth/phantom.json", "camera.yaml", "scan.yaml", *[
-                    f"ground_truth/masks/object/{m}" for m in masks]):
-        assert (a / rel).read_bytes() == (b / rel).read_bytes(), rel
+    for path in (gt.truth_cameras, gt.truth_markers, gt.truth_mesh, gt.truth_phantom, gt.camera_yaml,
+                 gt.scan_yaml, *[gt.truth_masks_dir("object") / m for m in masks]):
+        rel = path.relative_to(a)
+        assert path.read_bytes() == (b / rel).read_bytes(), rel
     fa, fb = _decode(a / "video.mp4"), _decode(b / "video.mp4")
     assert len(fa) == len(fb) == 15
     for x, y in zip(fa, fb, strict=True):
@@ -272,11 +275,8 @@ def test_synth_command_writes_the_contract_and_is_deterministic(tmp_path: Path) 
 
 
 def test_synth_different_seed_changes_the_scan(tmp_path: Path) -> None:
-    assert _synth(tmp_path / "a", "--duration", "0.1") == 0
-    assert cli.main(["synth", "--phantom", "tt-cylindrical", "--seed", "4", "--size", "320x180",
-                     "--duration", "0.1", "--out", str(tmp_path / "b")]) == 0
-    ca = json.loads((tmp_path / "a" / "ground_truth" / "cameras.json").read_text())
-    cb = json.loads((tmp_path / "b" / "ground_truth" / "cameras.json").read_text())
+    ca = _synth(tmp_path / "a", duration_s=0.1).load_truth_cameras()
+    cb = _synth(tmp_path / "b", seed=4, duration_s=0.1).load_truth_cameras()
     assert not np.allclose(ca["frames"][0]["t"], cb["frames"][0]["t"])
 
 
@@ -309,8 +309,7 @@ def test_distorted_render_matches_opencv_projection() -> None:
 
 def test_distortion_option_writes_an_opencv_camera(tmp_path: Path) -> None:
     out = tmp_path / "d"
-    assert cli.main(["synth", "--phantom", "tt-conical", "--size", "320x180", "--duration", "0.034",
-                     "--distortion=-0.08,0.03", "--out", str(out)]) == 0
+    synthesize("tt-conical", out, width=320, height=180, duration_s=0.034, distortion=(-0.08, 0.03))
     scan = inspect_folder(out)
     assert scan.camera.model == "OPENCV" and scan.camera.has_distortion
     assert (scan.camera.k1, scan.camera.k2) == (-0.08, 0.03)
@@ -319,12 +318,11 @@ def test_distortion_option_writes_an_opencv_camera(tmp_path: Path) -> None:
 
 def test_stills_preset_writes_jpegs(tmp_path: Path) -> None:
     out = tmp_path / "p"
-    assert cli.main(["synth", "--phantom", "tf-aqua", "--preset", "photo", "--size", "400x300",
-                     "--shots", "3", "--out", str(out)]) == 0
+    synthesize("tf-aqua", out, preset="photo", width=400, height=300, shots=3)
     scan = inspect_folder(out)
     assert scan.kind == "stills" and [p.name for p in scan.media] == [
         "photo_0000.jpg", "photo_0001.jpg", "photo_0002.jpg"]
-    cams = json.loads((out / "ground_truth" / "cameras.json").read_text())
+    cams = InputFolder(out).load_truth_cameras()
     assert [f["ring"] for f in cams["frames"]] == [0, 1, 2]
     assert scan.info.limb == "TF"
 
@@ -339,10 +337,10 @@ def test_photo_condition_options(tmp_path: Path) -> None:
                      "--shading", "0.5", "--out", str(out)]) == 0
     scan = inspect_folder(out)
     assert (scan.info.markers.dictionary, scan.info.markers.size_mm) == ("DICT_6X6_250", 30.0)
-    truth = json.loads((out / "ground_truth" / "markers.json").read_text())["markers"]
+    truth = InputFolder(out).load_truth_markers()["markers"]
     c = np.array(truth["0"])
     assert float(np.linalg.norm(c[1] - c[0])) == pytest.approx(30.0)
-    assert json.loads((out / "ground_truth" / "synth.json").read_text())["config"]["shading"] == 0.5
+    assert InputFolder(out).load_truth_synth()["config"]["shading"] == 0.5
 
 
 def test_photo_condition_imperfections() -> None:
@@ -393,6 +391,7 @@ def test_existing_output_folder_is_refused(tmp_path: Path, capsys: pytest.Captur
     out = tmp_path / "o"
     out.mkdir()
     (out / "keep.txt").write_text("x")
-    assert _synth(out) != 0
+    assert cli.main(["synth", "--phantom", "tt-cylindrical", "--preset", "ci", "--seed", "3",
+                     "--size", "320x180", "--duration", "0.5", "--out", str(out)]) != 0
     assert "exists" in capsys.readouterr().err
     assert (out / "keep.txt").exists()

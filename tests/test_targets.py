@@ -10,17 +10,17 @@ import cv2
 import numpy as np
 import pytest
 
-from limbscan import aruco
 from limbscan.cli import main as cli_main
 from limbscan.errors import InputError
-from limbscan.targets import CharucoSpec, charuco_sheet, marker_sheet, parse_page, rasterise
+from limbscan.markers.detect import MarkerDetector
+from limbscan.targets import CharucoSpec, charuco_sheet, marker_sheet, parse_page, rasterise, write_drawing
 
 SVG = "{http://www.w3.org/2000/svg}"
 
 
 def test_svg_marker_sheet_geometry(tmp_path: Path) -> None:
     out = tmp_path / "sheet.svg"
-    assert cli_main(["targets", "markers", "--out", str(out), "--count", "12", "--size-mm", "25"]) == 0
+    write_drawing(marker_sheet("DICT_4X4_50", 12, 25.0, 0, parse_page("A4")), out)
     text = out.read_text()
     root = ET.fromstring(text)
     assert root.get("width") == "210mm" and root.get("height") == "297mm"
@@ -49,7 +49,7 @@ def test_rasterised_markers_have_the_stated_size() -> None:
     dpi = 300.0
     img = rasterise(marker_sheet("DICT_4X4_50", 8, 20.0), dpi)
     assert abs(img.shape[0] - 297 / 25.4 * dpi) < 1 and abs(img.shape[1] - 210 / 25.4 * dpi) < 1
-    res = aruco.MarkerDetector("DICT_4X4_50").detect(img)
+    res = MarkerDetector("DICT_4X4_50").detect(img)
     assert sorted(res.tags) == list(range(8))
     expected = 20.0 / 25.4 * dpi
     for quad in res.tags.values():
@@ -59,7 +59,7 @@ def test_rasterised_markers_have_the_stated_size() -> None:
 
 def test_pdf_page_size(tmp_path: Path) -> None:
     out = tmp_path / "sheet.pdf"
-    assert cli_main(["targets", "markers", "--out", str(out), "--page", "A3"]) == 0
+    write_drawing(marker_sheet(page=parse_page("A3")), out)
     data = out.read_bytes()
     assert data.startswith(b"%PDF")
     box = [float(v) for v in re.search(rb"/MediaBox \[\s*([\d.\s]+)\]", data).group(1).split()]  # type: ignore[union-attr]
@@ -76,6 +76,7 @@ def test_charuco_board_squares_have_the_stated_size(tmp_path: Path) -> None:
     pts = dict(zip(ids.ravel().tolist(), corners.reshape(-1, 2), strict=True))
     step = np.linalg.norm(pts[1] - pts[0])  # neighbouring inner corners along x
     assert step == pytest.approx(30.0 / 25.4 * dpi, abs=0.5)
+    # the command line's way to the same board
     assert cli_main(["targets", "charuco", "--out", str(tmp_path / "b.svg"), "--squares", "7x5",
                      "--square-mm", "30", "--marker-mm", "22"]) == 0
 

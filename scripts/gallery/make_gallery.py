@@ -1,5 +1,5 @@
 #!/usr/bin/env python
-"""Render the README gallery: one eye-level frame of each phantom (seed 0), as JPEG.
+"""Render the phantom gallery of docs/stages/synth.md: one eye-level frame of each phantom (seed 0), as JPEG.
 
     nice -n 10 python scripts/gallery/make_gallery.py
 """
@@ -38,7 +38,7 @@ def main() -> None:
         elev, az = np.radians(28.0), np.radians(150.0 if label == "tf-ischial" else -60.0)
         centre = np.array([0.0, 0.0, aim]) + distance * np.array(
             [np.cos(elev) * np.cos(az), np.cos(elev) * np.sin(az), np.sin(elev)])
-        R = cm.look_at(centre, np.array([0.0, 0.0, aim]))
+        R, _ = cm.look_at(centre, np.array([0.0, 0.0, aim]))
         renderer = Renderer(scene, w, h)
         img = renderer.render(K, R, -R @ centre)
         renderer.release()

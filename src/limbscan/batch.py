@@ -19,7 +19,7 @@ from pathlib import Path
 from typing import Any
 
 from limbscan.errors import InputError, LimbscanError
-from limbscan.fileio import atomic_path, read_json
+from limbscan.fileio import atomic_path
 from limbscan.inputs import InputFolder
 
 log = logging.getLogger(__name__)
@@ -94,18 +94,33 @@ def discover_scans(source: Path) -> list[Path]:
     else:
         folders = [Path(line.strip()) for line in text.splitlines()
                    if line.strip() and not line.lstrip().startswith("#")]
-    out = [(p if p.is_absolute() else base / p).resolve() for p in folders]
+    out = list(dict.fromkeys((p if p.is_absolute() else base / p).resolve() for p in folders))
     if not out:
         raise InputError(f"{source} lists no scan folders", "write one scan folder per line")
     return out
 
 
-def work_for(folder: Path, work_root: Path | None) -> Path:
+def work_folders(folders: Sequence[Path], work_root: Path | None) -> list[Path]:
+    """One work folder per scan: beside it (``<scan>.limbscan``) or, with ``work_root``, under
+    it at the scan's path relative to the scans' common folder, so that ``A/scan`` and
+    ``B/scan`` never share one."""
     from limbscan.scanfolder import default_work_dir
 
+    resolved = [Path(f).resolve() for f in folders]
     if work_root is None:
-        return default_work_dir(folder)
-    return (Path(work_root) / folder.name).resolve()
+        out = [default_work_dir(f) for f in resolved]
+    else:
+        common = Path(os.path.commonpath(resolved)) if resolved else Path("/")
+        if common in resolved:
+            common = common.parent
+        out = [(Path(work_root) / f.relative_to(common)).resolve() for f in resolved]
+    seen: dict[Path, Path] = {}
+    for folder, work in zip(resolved, out, strict=True):
+        if work in seen:
+            raise InputError(f"scans {seen[work]} and {folder} would share the work folder {work}",
+                             "list each scan folder once")
+        seen[work] = folder
+    return out
 
 
 def process_scan(job: ScanJob) -> ScanResult:
@@ -227,24 +242,34 @@ def run_dask(jobs: Sequence[ScanJob], scheduler: str,
         client.close()
 
 
+def spreadsheet_cell(value: Any) -> Any:
+    """A CSV cell a spreadsheet shows as text: strings that would start a formula (``=``,
+    ``+``, ``-``, ``@``, tab, carriage return) get a leading apostrophe; numbers stay."""
+    if isinstance(value, str) and value[:1] in ("=", "+", "-", "@", "\t", "\r"):
+        return "'" + value
+    return value
+
+
 def write_results(results: Iterable[ScanResult], path: Path) -> None:
     """The batch results table (CSV) that ``limbscan study`` can read directly."""
     with atomic_path(path) as tmp, open(tmp, "w", newline="", encoding="utf-8") as f:
         writer = csv.DictWriter(f, fieldnames=list(RESULT_COLUMNS))
         writer.writeheader()
         for r in results:
-            writer.writerow(r.row())
+            writer.writerow({k: spreadsheet_cell(v) for k, v in r.row().items()})
 
 
 def collect_measurements(folders: Iterable[Path], work_root: Path | None, out: Path) -> int:
     """One CSV row per scan slice from every ``result/measurements.json``; returns rows written."""
+    from limbscan.scanfolder import ScanFolder
+
     rows: list[dict[str, Any]] = []
-    for folder in folders:
-        meas = work_for(folder, work_root) / "result" / "measurements.json"
-        if not meas.is_file():
+    folders = list(folders)
+    for folder, work in zip(folders, work_folders(folders, work_root), strict=True):
+        data = ScanFolder(folder, work).load_measurements()
+        if data is None:
             continue
-        data = read_json(meas)
-        base = {"scan": folder.name, "volume_ml": data.get("volume_ml"),
+        base = {"scan": spreadsheet_cell(folder.name), "volume_ml": data.get("volume_ml"),
                 "surface_area_cm2": data.get("surface_area_cm2"),
                 "roi_length_mm": data.get("roi_length_mm")}
         slices = data.get("slices") or [{}]

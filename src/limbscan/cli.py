@@ -10,7 +10,7 @@ from collections.abc import Sequence
 
 from limbscan import __version__
 from limbscan.commands import COMMANDS
-from limbscan.errors import LimbscanError
+from limbscan.errors import FileSystemError, LimbscanError
 from limbscan.logs import setup_console
 
 log = logging.getLogger(__name__)
@@ -44,13 +44,28 @@ def main(argv: Sequence[str] | None = None) -> int:
         code: int = args.func(args)
         return code
     except LimbscanError as exc:
-        if debug:
-            traceback.print_exc()
-        print(f"limbscan: error: {exc.one_line()}", file=sys.stderr)
-        return exc.exit_code
+        return _fail(exc, debug)
+    except OSError as exc:
+        return _fail(FileSystemError.from_os_error(exc), debug)
+    except MemoryError:
+        return _fail(LimbscanError("out of memory",
+                                   "close other programs, or lower the image sizes "
+                                   "(frames.max_side, dense.max_image_size)"), debug)
     except KeyboardInterrupt:
         print("limbscan: interrupted; rerun the same command to resume", file=sys.stderr)
         return 130
+    except Exception as exc:  # a bug: one line, the traceback with --debug
+        err = LimbscanError(f"internal error: {type(exc).__name__}: {exc}",
+                            "rerun with --debug for the traceback and report it")
+        err.exit_code = 70
+        return _fail(err, debug)
+
+
+def _fail(exc: LimbscanError, debug: bool) -> int:
+    if debug:
+        traceback.print_exc()
+    print(f"limbscan: error: {exc.one_line()}", file=sys.stderr)
+    return exc.exit_code
 
 
 if __name__ == "__main__":

@@ -12,6 +12,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import os
+import reprlib
 import types
 import typing
 from dataclasses import dataclass, field
@@ -19,9 +20,8 @@ from importlib import resources
 from pathlib import Path
 from typing import Any, ClassVar, Literal, TypeVar, get_args, get_origin
 
-import yaml
-
 from limbscan.errors import ConfigError
+from limbscan.fileio import load_yaml
 
 T = TypeVar("T")
 
@@ -206,14 +206,14 @@ class MarkersConfig(Checked):
     dilation_per_tag: bool = False
     """With ``correct_dilation``, remove each tag's own measured dilation (blur and defocus
     vary across an image) instead of the image's median; tags whose inner edges cannot be
-    measured (borders under 4 px) get the median. The ``ci`` preset: see the README, Stage C."""
+    measured (borders under 4 px) get the median. The ``ci`` preset: see docs/stages/markers.md."""
     common_level: bool = False
     """Locate each marker side's outer edge at one grey level, the median of its profiles'
     mid-levels, instead of each profile at the mean of its own two-sample ends (and, with
     ``dilation_edge: level``, the inner edges of that side's border at the same level). The
-    ``ci`` preset: on its renders it puts every map's corners within 0.05 mm (see the
-    README, Stage C); on the ``photo`` and ``video`` presets' 'level' inner edges it is
-    mixed, so they keep it off."""
+    ``ci`` preset: on its renders it puts every map's corners within 0.05 mm (see
+    docs/stages/markers.md); on the ``photo`` and ``video`` presets' 'level' inner edges it
+    is mixed on renders, so they keep it off until it is measured on real photographs."""
     warn_side_spread_percent: float = 0.2
     """Warn (log and ``report.json`` ``warnings``) when the tags' freely re-triangulated
     sides spread by more than this (%): corners that disagree this much (blurred, small or
@@ -265,7 +265,7 @@ class SfmConfig(Checked):
     the ``video`` preset: 16) extracts from the images as they are. Matching, mapping and
     the dense stage use the real images. Where ``max_num_features`` was the limit, the
     freed budget adds keypoints inside the mask (ci frames: +9-17 %), which changes the
-    models (see the README, Stage D)."""
+    models (see docs/stages/sfm.md)."""
     sift_clahe: float = 0.0
     """Clip limit of a CLAHE (8x8 tiles) on the grey levels SIFT reads; 0 = off. Dark or
     low-contrast skin gives SIFT almost no keypoints (ci tt-cylindrical: 14 per frame on the
@@ -455,21 +455,34 @@ def _type_name(tp: Any) -> str:
     return getattr(tp, "__name__", str(tp))
 
 
+_REPR = reprlib.Repr()
+_REPR.maxlevel, _REPR.maxlist, _REPR.maxtuple, _REPR.maxdict = 2, 4, 4, 4
+_REPR.maxstring, _REPR.maxother = 40, 40
+
+
+def _short(value: Any) -> str:
+    """A value as an error message shows it: short, however big the value."""
+    return _REPR.repr(value)
+
+
 def _coerce(value: Any, tp: Any, key: str, source: str) -> Any:
     """Check ``value`` against the annotation ``tp`` and return it (tuples for lists)."""
     origin = get_origin(tp)
     if dataclasses.is_dataclass(tp) and isinstance(tp, type):
         if not isinstance(value, dict):
-            raise ConfigError(f"{source}: '{key}' must be a mapping, got {value!r}")
+            raise ConfigError(f"{source}: '{key}' must be a mapping, got {_short(value)}")
         return overlay(tp(), value, source, prefix=f"{key}.")
     if origin is Literal:
         if value not in get_args(tp):
-            raise ConfigError(f"{source}: '{key}' must be one of {_type_name(tp)}, got {value!r}")
+            raise ConfigError(f"{source}: '{key}' must be one of {_type_name(tp)}, got {_short(value)}")
         return value
     if origin in (typing.Union, types.UnionType):
         args = get_args(tp)
         if value is None and type(None) in args:
             return None
+        options = [a for a in args if a is not type(None)]
+        if len(options) == 1:           # X | None: X's own error says what is wrong
+            return _coerce(value, options[0], key, source)
         errors = []
         for arg in args:
             if arg is type(None):
@@ -478,38 +491,38 @@ def _coerce(value: Any, tp: Any, key: str, source: str) -> Any:
                 return _coerce(value, arg, key, source)
             except ConfigError as exc:
                 errors.append(exc)
-        raise ConfigError(f"{source}: '{key}' has the wrong type: got {value!r}")
+        raise ConfigError(f"{source}: '{key}' has the wrong type: got {_short(value)}")
     if origin is tuple:
         args = get_args(tp)
         if not isinstance(value, list | tuple):
-            raise ConfigError(f"{source}: '{key}' must be a list, got {value!r}")
+            raise ConfigError(f"{source}: '{key}' must be a list, got {_short(value)}")
         if len(args) == 2 and args[1] is Ellipsis:
             return tuple(_coerce(v, args[0], f"{key}[{i}]", source) for i, v in enumerate(value))
         if len(value) != len(args):
-            raise ConfigError(f"{source}: '{key}' must have {len(args)} items, got {value!r}")
+            raise ConfigError(f"{source}: '{key}' must have {len(args)} items, got {_short(value)}")
         return tuple(_coerce(v, a, f"{key}[{i}]", source) for i, (v, a) in
                      enumerate(zip(value, args, strict=True)))
     if origin is dict or tp is dict:
         if not isinstance(value, dict):
-            raise ConfigError(f"{source}: '{key}' must be a mapping, got {value!r}")
+            raise ConfigError(f"{source}: '{key}' must be a mapping, got {_short(value)}")
         return dict(value)
     if tp is bool:
         if not isinstance(value, bool):
-            raise ConfigError(f"{source}: '{key}' must be true or false, got {value!r}")
+            raise ConfigError(f"{source}: '{key}' must be true or false, got {_short(value)}")
         return value
     if tp is int:
         if isinstance(value, bool) or not isinstance(value, int):
-            raise ConfigError(f"{source}: '{key}' must be an integer, got {value!r}")
+            raise ConfigError(f"{source}: '{key}' must be an integer, got {_short(value)}")
         return value
     if tp is float:
         if isinstance(value, bool) or not isinstance(value, int | float):
-            raise ConfigError(f"{source}: '{key}' must be a number, got {value!r}")
+            raise ConfigError(f"{source}: '{key}' must be a number, got {_short(value)}")
         if not math.isfinite(value):
-            raise ConfigError(f"{source}: '{key}' must be a finite number, got {value!r}")
+            raise ConfigError(f"{source}: '{key}' must be a finite number, got {_short(value)}")
         return float(value)
     if tp is str:
         if not isinstance(value, str):
-            raise ConfigError(f"{source}: '{key}' must be a string, got {value!r}")
+            raise ConfigError(f"{source}: '{key}' must be a string, got {_short(value)}")
         return value
     if tp is Any:
         return value
@@ -545,23 +558,6 @@ def overlay(base: T, data: dict[str, Any], source: str, prefix: str = "") -> T:
 def from_dict(cls: type[T], data: dict[str, Any] | None, source: str) -> T:
     """Build ``cls`` from defaults with ``data`` laid over them."""
     return overlay(cls(), data or {}, source)
-
-
-def load_yaml(path: Path) -> dict[str, Any]:
-    """Read a YAML mapping; a syntax error or a non-mapping is a ConfigError."""
-    try:
-        text = Path(path).read_text(encoding="utf-8")
-    except OSError as exc:
-        raise ConfigError(f"cannot read {path}: {exc.strerror}") from exc
-    try:
-        data = yaml.safe_load(text)
-    except yaml.YAMLError as exc:
-        raise ConfigError(f"{path}: invalid YAML: {' '.join(str(exc).split())}") from exc
-    if data is None:
-        return {}
-    if not isinstance(data, dict):
-        raise ConfigError(f"{path}: expected a mapping at the top level")
-    return data
 
 
 def preset_dir() -> Path:

@@ -7,7 +7,17 @@ and shows a traceback.
 
 from __future__ import annotations
 
+import errno
 from pathlib import Path
+from typing import ClassVar
+
+MAX_MESSAGE = 600
+MAX_HINT = 300
+
+
+def _bounded(text: str, limit: int) -> str:
+    flat = " ".join(str(text)[: 4 * limit].split())
+    return flat if len(flat) <= limit else flat[: limit - 3] + "..."
 
 
 class LimbscanError(Exception):
@@ -21,9 +31,11 @@ class LimbscanError(Exception):
         self.hint = hint
 
     def one_line(self) -> str:
-        text = " ".join(self.message.split())
+        """The message and the hint on one line, each cut to a bounded length (a hostile
+        input must not make the error itself huge)."""
+        text = _bounded(self.message, MAX_MESSAGE)
         if self.hint:
-            text += f" -- fix: {' '.join(self.hint.split())}"
+            text += f" -- fix: {_bounded(self.hint, MAX_HINT)}"
         return text
 
     def __str__(self) -> str:
@@ -36,6 +48,33 @@ class InputError(LimbscanError):
 
 class ConfigError(InputError):
     """A configuration file or value is invalid (names the key and the file)."""
+
+
+class FileSystemError(LimbscanError):
+    """A file or folder could not be read or written (permissions, read-only or full disk,
+    a file where a folder should be)."""
+
+    exit_code = 7
+
+    HINTS: ClassVar[dict[int, str]] = {
+        errno.EACCES: "check the permissions of that path, or choose another --work folder",
+        errno.EPERM: "check the permissions of that path, or choose another --work folder",
+        errno.EROFS: "the file system is read-only: choose a --work folder on a writable disk",
+        errno.ENOSPC: "the disk is full: free some space or choose a --work folder on "
+                      "another disk, then rerun (finished stages are kept)",
+        errno.EDQUOT: "the disk quota is exceeded: free some space, then rerun",
+        errno.ENOTDIR: "a file stands where a folder is needed: give a folder path",
+        errno.EEXIST: "a file stands where a folder is needed: give a folder path",
+        errno.EISDIR: "a folder stands where a file is needed: give a file path",
+        errno.ENOENT: "the folder does not exist: create it first or fix the path",
+    }
+
+    @classmethod
+    def from_os_error(cls, exc: OSError) -> FileSystemError:
+        where = exc.filename if exc.filename is not None else "a file"
+        reason = exc.strerror or type(exc).__name__
+        return cls(f"cannot use {where}: {reason}",
+                   cls.HINTS.get(exc.errno or 0, "check the path and the disk"))
 
 
 class MissingToolError(LimbscanError):

@@ -1,4 +1,4 @@
-"""Atomic file and folder writes, and JSON/YAML helpers.
+"""Atomic file and folder writes, JSON helpers and the bounded YAML reader.
 
 Every artefact is written to a temporary name in the same folder and then renamed
 with :func:`os.replace`, so an interrupted run never leaves a truncated file that
@@ -17,6 +17,9 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import yaml
+
+from limbscan.errors import ConfigError
 
 
 def _json_default(obj: Any) -> Any:
@@ -98,3 +101,70 @@ def replace_dir(src: Path, dst: Path) -> None:
         shutil.rmtree(trash, ignore_errors=True)
     else:
         os.replace(src, dst)
+
+
+MAX_YAML_BYTES = 1 << 20
+"""A scan.yaml, camera.yaml or config file is a few hundred bytes; more is not one."""
+
+
+class _BoundedLoader(yaml.SafeLoader):
+    """PyYAML's safe loader with a budget: at most 10 aliases and 40 levels of nesting, so
+    a few hundred bytes of YAML cannot expand into gigabytes (an alias bomb) anywhere."""
+
+    MAX_ALIASES = 10
+    MAX_DEPTH = 40
+
+    def __init__(self, stream: str) -> None:
+        super().__init__(stream)
+        self._aliases = 0
+        self._depth = 0
+
+    def compose_node(self, parent: Any, index: Any) -> Any:
+        if self.check_event(yaml.AliasEvent):
+            self._aliases += 1
+            if self._aliases > self.MAX_ALIASES:
+                raise yaml.YAMLError(f"more than {self.MAX_ALIASES} aliases")
+        self._depth += 1
+        try:
+            if self._depth > self.MAX_DEPTH:
+                raise yaml.YAMLError(f"nested deeper than {self.MAX_DEPTH} levels")
+            return super().compose_node(parent, index)
+        finally:
+            self._depth -= 1
+
+
+def _yaml_problem(exc: yaml.YAMLError) -> str:
+    """Where and what, without echoing the file's text."""
+    if isinstance(exc, yaml.MarkedYAMLError) and exc.problem_mark is not None:
+        mark = exc.problem_mark
+        return f"{exc.problem or exc.context} (line {mark.line + 1}, column {mark.column + 1})"
+    return str(exc)
+
+
+def load_yaml(path: Path) -> dict[str, Any]:
+    """Read a YAML mapping (UTF-8, at most 1 MiB, a bounded number of aliases and levels);
+    a syntax error, another encoding or a non-mapping is a ConfigError."""
+    path = Path(path)
+    try:
+        size = path.stat().st_size
+        if size > MAX_YAML_BYTES:
+            raise ConfigError(f"{path} is {size} bytes, too large for a YAML settings file",
+                              "give the scan's own small YAML file")
+        text = path.read_bytes().decode("utf-8")
+    except OSError as exc:
+        raise ConfigError(f"cannot read {path}: {exc.strerror}") from exc
+    except UnicodeDecodeError as exc:
+        raise ConfigError(f"{path} is not UTF-8 text (byte {exc.start})",
+                          "save it as UTF-8 plain text") from exc
+    try:
+        data = yaml.load(text, Loader=_BoundedLoader)
+    except yaml.YAMLError as exc:
+        raise ConfigError(f"{path}: invalid YAML: {_yaml_problem(exc)}",
+                          "fix the file (plain YAML mappings, no aliases needed)") from exc
+    except RecursionError as exc:
+        raise ConfigError(f"{path}: invalid YAML: nested too deeply") from exc
+    if data is None:
+        return {}
+    if not isinstance(data, dict):
+        raise ConfigError(f"{path}: expected a mapping at the top level")
+    return data

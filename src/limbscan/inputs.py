@@ -15,9 +15,9 @@ from typing import Any, ClassVar, Literal
 import numpy as np
 import yaml
 
-from limbscan.config import Checked, Ranges, from_dict, load_yaml
+from limbscan.config import Checked, Ranges, from_dict
 from limbscan.errors import ConfigError, InputError
-from limbscan.fileio import read_json, write_text
+from limbscan.fileio import load_yaml, read_json, write_text
 
 VIDEO_SUFFIXES = (".mp4", ".mov", ".mkv", ".avi", ".m4v")
 STILL_SUFFIXES = (".jpg", ".jpeg", ".png")
@@ -171,7 +171,53 @@ def load_scan_info(path: Path | None) -> ScanInfo:
     info.roi.check(str(path))
     if info.markers.size_mm <= 0:
         raise ConfigError(f"{path}: 'markers.size_mm' must be positive")
+    check_dictionary(info.markers.dictionary, str(path))
     return info
+
+
+def check_dictionary(name: str, source: str) -> None:
+    """``markers.dictionary`` must name one of OpenCV's predefined ArUco dictionaries."""
+    import cv2
+
+    if not (name.startswith("DICT_") and isinstance(getattr(cv2.aruco, name, None), int)):
+        known = sorted(n for n in dir(cv2.aruco) if n.startswith("DICT_"))
+        raise ConfigError(f"{source}: 'markers.dictionary' {name[:60]!r} is not an ArUco "
+                          "dictionary", f"use one of OpenCV's names, e.g. {', '.join(known[:4])}")
+
+
+MAX_IMAGE_SIDE = 16384
+MAX_IMAGE_PIXELS = 200_000_000
+"""Stills larger than this are refused from their header, before anything decodes them."""
+
+
+def check_still(path: Path) -> tuple[int, int]:
+    """A still's size from its header (nothing is decoded); unreadable or absurd: an error."""
+    from PIL import Image
+
+    try:
+        with Image.open(path) as img:
+            w, h = img.size
+    except Image.DecompressionBombError as exc:
+        raise InputError(f"photo {path} claims more than {MAX_IMAGE_PIXELS // 1_000_000} MP",
+                         f"give photos of at most {MAX_IMAGE_SIDE} px a side") from exc
+    except (OSError, ValueError) as exc:
+        raise InputError(f"photo {path} cannot be read as an image "
+                         f"({type(exc).__name__}: {str(exc)[:80]})",
+                         "remove the file or replace it with the camera's original") from exc
+    if w <= 0 or h <= 0 or max(w, h) > MAX_IMAGE_SIDE or w * h > MAX_IMAGE_PIXELS:
+        raise InputError(f"photo {path} claims {w}x{h} pixels",
+                         f"give photos of at most {MAX_IMAGE_SIDE} px a side "
+                         f"({MAX_IMAGE_PIXELS // 1_000_000} MP)")
+    return w, h
+
+
+def _inside(folder: Path, path: Path) -> None:
+    """Files of a scan folder must lie in it (a link to elsewhere is refused)."""
+    target = path.resolve()
+    root = folder.resolve()
+    if target != root and root not in target.parents:
+        raise InputError(f"{path} links to {target}, outside the scan folder",
+                         "copy the file into the scan folder instead of linking to it")
 
 
 class InputFolder:
@@ -220,6 +266,14 @@ class InputFolder:
 
     def save_scan_yaml(self, text: str) -> None:
         write_text(self.scan_yaml, text)
+
+    def check_exists(self) -> None:
+        if not self.folder.exists():
+            raise InputError(f"scan folder {self.folder} does not exist",
+                             "give the folder that holds the video or photos and camera.yaml")
+        if not self.folder.is_dir():
+            raise InputError(f"{self.folder} is not a folder",
+                             "give the folder that holds the video or photos, not a file")
 
     def media_files(self) -> tuple[list[Path], list[Path]]:
         """(videos, stills) found at the top level and in ``photos/``, sorted."""
@@ -292,13 +346,8 @@ class InputFolder:
 def inspect_folder(folder: Path, allow_mixed: bool = False) -> ScanInput:
     """Check a scan folder against the input contract and describe it."""
     folder = Path(folder)
-    if not folder.exists():
-        raise InputError(f"scan folder {folder} does not exist",
-                         "give the folder that holds the video or photos and camera.yaml")
-    if not folder.is_dir():
-        raise InputError(f"{folder} is not a folder",
-                         "give the folder that holds the video or photos, not a file")
     inp = InputFolder(folder)
+    inp.check_exists()
     videos, stills = inp.media_files()
     if not videos and not stills:
         raise InputError(
@@ -314,6 +363,9 @@ def inspect_folder(folder: Path, allow_mixed: bool = False) -> ScanInput:
         raise InputError(f"{folder} holds {len(videos)} videos "
                          f"({', '.join(v.name for v in videos[:3])})",
                          "keep one video per scan folder (or set frames.allow_mixed: true)")
+    for p in (*videos, *stills, inp.camera_yaml, inp.scan_yaml):
+        if p.exists() or p.is_symlink():
+            _inside(folder, p)
     camera_yaml = inp.camera_yaml
     if not camera_yaml.is_file():
         raise InputError(f"{camera_yaml} is missing",
@@ -324,6 +376,8 @@ def inspect_folder(folder: Path, allow_mixed: bool = False) -> ScanInput:
     info = load_scan_info(scan_yaml if scan_yaml.is_file() else None)
     kind: Literal["video", "stills"] = "video" if videos else "stills"
     media = tuple(videos + stills) if allow_mixed else tuple(videos or stills)
+    for still in (p for p in media if p.suffix.lower() in STILL_SUFFIXES):
+        check_still(still)
     return ScanInput(folder=folder, kind=kind, media=media, camera_yaml=camera_yaml,
                      camera=camera, scan_yaml=scan_yaml if scan_yaml.is_file() else None,
                      info=info)

@@ -24,6 +24,7 @@ from limbscan.config import PipelineConfig, build_config, overlay
 from limbscan.errors import InputError, StageError
 from limbscan.fileio import read_json_dict
 from limbscan.inputs import InputFolder, ScanInput
+from limbscan.lock import WorkFolderLock
 from limbscan.logs import add_file_log, remove_file_log
 from limbscan.runner import StageOutcome, run_pipeline
 from limbscan.scanfolder import ScanFolder
@@ -72,10 +73,11 @@ def prepare(folder: Path, preset: str | None = None, config_file: Path | None = 
     input) < scan.yaml ``config:`` < ``config_file`` < ``overrides`` (a mapping of the same
     keys, for library callers)."""
     inp = InputFolder(folder)
+    inp.check_exists()
     info = inp.load_scan_info()
     # The input kind decides the default preset; allow_mixed is only known after the config.
-    probe = inp.inspect(allow_mixed=True)
-    chosen = preset or info.preset or ("video" if probe.kind == "video" else "photo")
+    videos, _ = inp.media_files()
+    chosen = preset or info.preset or ("video" if videos else "photo")
     config = build_config(chosen, info.config, str(inp.scan_yaml), config_file)
     if overrides:
         config = overlay(config, dict(overrides), "run_scan(overrides=...)")
@@ -104,28 +106,31 @@ def run_scan(
     scan_input, cfg, chosen = prepare(folder, preset, Path(config) if config else None,
                                       overrides)
     scan = ScanFolder(folder, Path(work) if work else None)
-    scan.create()
-    add_file_log(scan.log_file)
-    try:
-        log.info("scan %s (%s, %d file(s)), preset %s, work folder %s", scan.input_dir,
-                 scan_input.kind, len(scan_input.media), chosen, scan.work_dir)
+    states: dict[str, str] = {}
+    with WorkFolderLock(scan.work_dir):
+        scan.create()
+        add_file_log(scan.log_file)
         try:
-            outcomes = run_pipeline(scan, cfg, scan_input, from_stage=from_, to_stage=to,
-                                    only=only, force=force)
+            log.info("scan %s (%s, %d file(s)), preset %s, work folder %s", scan.input_dir,
+                     scan_input.kind, len(scan_input.media), chosen, scan.work_dir)
+            try:
+                outcomes = run_pipeline(scan, cfg, scan_input, from_stage=from_, to_stage=to,
+                                        only=only, force=force, states=states)
+            finally:
+                _report(scan, scan_input, chosen, states)
+            log.info("report: %s", scan.report_html)
         finally:
-            _report(scan, scan_input, chosen)
-        log.info("report: %s", scan.report_html)
-    finally:
-        remove_file_log()
+            remove_file_log()
     return RunResult(scan.input_dir, scan.work_dir, chosen, scan_input, cfg, outcomes)
 
 
-def _report(scan: ScanFolder, scan_input: ScanInput, preset: str) -> None:
-    """Write the HTML report of whatever has been produced (also after a failure)."""
+def _report(scan: ScanFolder, scan_input: ScanInput, preset: str, states: dict[str, str]
+            ) -> None:
+    """Write the HTML report of whatever is current (also after a failure)."""
     from limbscan.report import write_report
 
     try:
-        write_report(scan, scan_input, preset)
+        write_report(scan, scan_input, preset, states)
     except Exception as exc:  # the report must never hide the run's own outcome
         log.warning("could not write the report: %s", exc)
 

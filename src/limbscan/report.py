@@ -14,6 +14,7 @@ import html
 import io
 import json
 import logging
+from collections.abc import Collection
 from pathlib import Path
 from typing import Any, cast
 
@@ -21,7 +22,7 @@ import numpy as np
 
 from limbscan.fileio import read_json_dict, write_text
 from limbscan.inputs import ScanInput
-from limbscan.scanfolder import STAGE_FOLDERS, ScanFolder, frame_files
+from limbscan.scanfolder import STAGE_FOLDERS, ScanFolder
 
 log = logging.getLogger(__name__)
 
@@ -57,10 +58,10 @@ def _read(path: Path) -> dict[str, Any]:
     return read_json_dict(path) or {}
 
 
-def _frames_strip(scan: ScanFolder, n: int = 6) -> str:
+def _frames_strip(scan: ScanFolder, with_masks: bool, n: int = 6) -> str:
     import cv2
 
-    frames = frame_files(scan.final_stage_dir("frames") / "images")
+    frames = scan.frame_paths()
     if not frames:
         return '<p class="missing">no frames selected yet</p>'
     picks = [frames[int(i)] for i in np.linspace(0, len(frames) - 1, min(n, len(frames)))]
@@ -69,8 +70,8 @@ def _frames_strip(scan: ScanFolder, n: int = 6) -> str:
         img = cv2.imread(str(f))
         if img is None:
             continue
-        mask_path = scan.final_stage_dir("masks") / "masks" / f.name
-        if mask_path.is_file():
+        mask_path = scan.mask_path(f)
+        if with_masks and mask_path.is_file():
             mask = cv2.imread(str(mask_path), cv2.IMREAD_GRAYSCALE)
             if mask is not None and mask.shape == img.shape[:2]:
                 tint = img.copy()
@@ -166,23 +167,25 @@ def _timing_bars(timings: dict[str, Any]) -> str:
     return _fig_img(fig, "per-stage wall time")
 
 
-def collect_warnings(scan: ScanFolder) -> list[tuple[str, str, str]]:
-    """(stage, message, advice) from every stage report plus checks of the figures."""
+def collect_warnings(scan: ScanFolder, current: Collection[str] = tuple(STAGE_FOLDERS)
+                     ) -> list[tuple[str, str, str]]:
+    """(stage, message, advice) from the reports of the ``current`` stages plus checks of
+    the figures."""
     out: list[tuple[str, str, str]] = []
     for stage in STAGE_FOLDERS:
-        rep = _read(scan.final_stage_dir(stage) / "report.json")
+        rep = _report(scan, stage, current)
         for w in rep.get("warnings", []) or []:
             if isinstance(w, dict):
                 out.append((stage, str(w.get("message", "")), str(w.get("advice", ""))))
             else:
                 out.append((stage, str(w), ""))
-    markers = _read(scan.final_stage_dir("markers") / "report.json")
+    markers = _report(scan, "markers", current)
     rms = markers.get("overall_rms_px", markers.get("rms_px"))
     if isinstance(rms, int | float) and rms > 1.0:
         out.append(("markers", f"marker reprojection RMS is {rms:.2f} px (above 1 px)",
                     "check camera.yaml (recalibrate with 'limbscan calibrate') and that the "
                     "markers are flat and printed at the stated size"))
-    sfm = _read(scan.final_stage_dir("sfm") / "report.json")
+    sfm = _report(scan, "sfm", current)
     frac = sfm.get("registered_fraction")
     if isinstance(frac, int | float) and frac < 0.95:
         out.append(("sfm", f"only {frac:.0%} of the frames were registered",
@@ -190,15 +193,30 @@ def collect_warnings(scan: ScanFolder) -> list[tuple[str, str, str]]:
     return out
 
 
-def write_report(scan: ScanFolder, scan_input: ScanInput | None = None, preset: str = "") -> Path:
-    """Write ``report/report.html`` for the scan and return its path."""
-    frames_rep = _read(scan.final_stage_dir("frames") / "report.json")
-    masks_rep = _read(scan.final_stage_dir("masks") / "report.json")
-    markers_rep = _read(scan.final_stage_dir("markers") / "report.json")
-    meas = _read(scan.result_file("measurements.json")) or _read(
-        scan.final_stage_dir("measure") / "measurements.json")
+def _report(scan: ScanFolder, stage: str, current: Collection[str]) -> dict[str, Any]:
+    return (scan.load_report(stage) or {}) if stage in current else {}
+
+
+def write_report(scan: ScanFolder, scan_input: ScanInput | None = None, preset: str = "",
+                 states: dict[str, str] | None = None) -> Path:
+    """Write ``report/report.html`` for the scan and return its path.
+
+    ``states`` (the runner's: stage -> current / stale / missing) limits the page to the
+    stages whose outputs are current; the others are listed as stale, so no figure of an
+    earlier configuration or upstream appears as this run's."""
+    current = [n for n in STAGE_FOLDERS if (states or {}).get(n, "current") == "current"]
+    stale = [n for n in STAGE_FOLDERS if (states or {}).get(n) == "stale"]
+    frames_rep = _report(scan, "frames", current)
+    masks_rep = _report(scan, "masks", current)
+    markers_rep = _report(scan, "markers", current)
+    meas = (scan.load_measurements() or {}) if "measure" in current else {}
     timings = _read(scan.timings_file)
     parts: list[str] = []
+    if stale:
+        parts.append('<section id="stale"><h2>Not current</h2><p class="stale">The outputs of '
+                     f"{_esc(', '.join(stale))} are from an earlier configuration, input or "
+                     "run, or damaged; they are not shown. Run the pipeline again to bring "
+                     "them up to date.</p></section>")
 
     rows = [("scan folder", scan.input_dir), ("work folder", scan.work_dir), ("preset", preset)]
     if scan_input is not None:
@@ -215,10 +233,11 @@ def write_report(scan: ScanFolder, scan_input: ScanInput | None = None, preset: 
     n_dec = frames_rep.get("decoded", "")
     parts.append('<section id="frames"><h2>Frame selection</h2>'
                  f"<p>selected frames: {_esc(n_sel)} of {_esc(n_dec)} decoded</p>"
-                 + _file_img(scan.final_stage_dir("frames") / "sharpness.png", "sharpness over time")
+                 + (_file_img(scan.frames_plot, "sharpness over time") if "frames" in current
+                    else '<p class="missing">not current</p>')
                  + "</section>")
     parts.append('<section id="masks"><h2>Selected frames and masks</h2>'
-                 + _frames_strip(scan)
+                 + (_frames_strip(scan, "masks" in current) if "frames" in current else "")
                  + (f"<p>flagged masks: {_esc(len(masks_rep.get('flagged', [])))}</p>"
                     if masks_rep else "") + "</section>")
     n_extra = markers_rep.get("marker_frames", {}).get("used")
@@ -229,7 +248,8 @@ def write_report(scan: ScanFolder, scan_input: ScanInput | None = None, preset: 
                     f"{_esc(round(float(markers_rep.get('overall_rms_px', 0.0)), 3))} px, planarity "
                     f"RMS {_esc(round(float(markers_rep.get('planarity_rms_mm', 0.0)), 3))} mm</p>"
                     if markers_rep else "")
-                 + _file_img(scan.final_stage_dir("markers") / "map.png", "marker map")
+                 + (_file_img(scan.markers_plot, "marker map") if "markers" in current
+                    else '<p class="missing">not current</p>')
                  + "</section>")
     parts.append('<section id="mesh"><h2>Final mesh</h2>'
                  + _mesh_renders(scan.result_file("limb.ply")) + "</section>")
@@ -251,7 +271,7 @@ def write_report(scan: ScanFolder, scan_input: ScanInput | None = None, preset: 
     parts.append('<section id="timings"><h2>Timings</h2>' + _timing_bars(timings)
                  + f"<p>total {_esc(timings.get('total_seconds', ''))} s, peak memory "
                    f"{_esc(timings.get('peak_mb', ''))} MB</p></section>")
-    warnings = collect_warnings(scan)
+    warnings = collect_warnings(scan, current)
     items = "".join(f"<li><b>{_esc(s)}</b>: {_esc(m)}" + (f" — <i>{_esc(a)}</i>" if a else "")
                     + "</li>" for s, m, a in warnings)
     parts.append('<section id="warnings"><h2>Warnings</h2>'
@@ -262,7 +282,7 @@ def write_report(scan: ScanFolder, scan_input: ScanInput | None = None, preset: 
             f"<title>{_esc(title)}</title><style>"
             "body{font-family:sans-serif;max-width:1200px;margin:auto;padding:1em}"
             "img{max-width:100%;border:1px solid #ccc}th{text-align:left;padding-right:1em}"
-            "section{margin-bottom:2em}.missing{color:#888}</style></head><body>"
+            "section{margin-bottom:2em}.missing{color:#888}.stale{color:#a40}</style></head><body>"
             f"<h1>{_esc(title)}</h1>" + "".join(parts)
             + f"<script type='application/json' id='limbscan-data'>"
               f"{_esc(json.dumps({'sections': list(SECTIONS), 'warnings': len(warnings)}))}"

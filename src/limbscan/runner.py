@@ -15,13 +15,10 @@ import hashlib
 import importlib
 import json
 import logging
-import resource
-import threading
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from importlib import metadata
-from pathlib import Path
 from typing import Any
 
 from limbscan import __version__
@@ -29,6 +26,9 @@ from limbscan.config import PipelineConfig, to_dict
 from limbscan.errors import InputError, LimbscanError, StageError
 from limbscan.fileio import read_json_dict, write_json
 from limbscan.inputs import ScanInput
+from limbscan.lock import WorkFolderLock
+from limbscan.manifest import build_manifest, check_manifest, file_sha256, manifest_digest
+from limbscan.memory import PeakMemory
 from limbscan.scanfolder import STAGE_FOLDERS, ScanFolder
 
 log = logging.getLogger(__name__)
@@ -49,30 +49,47 @@ class Stage:
     config_keys: tuple[str, ...]
     tools: tuple[str, ...] = ()
     description: str = ""
+    scan_keys: tuple[str, ...] = ()
+    """The ``scan.yaml`` fields (:class:`~limbscan.inputs.ScanInfo`) the stage reads (part
+    of the hash; editing ``notes`` re-runs nothing)."""
+    fingerprint: str | None = None
+    """``"module:function"`` taking the config and returning what else the output depends
+    on (external programs found at run time, e.g. OpenMVS's versions): part of the hash."""
 
     def resolve(self) -> StageFunc:
-        if callable(self.func):
-            return self.func
-        module, _, attr = self.func.partition(":")
-        fn: StageFunc = getattr(importlib.import_module(module), attr)
+        fn: StageFunc = _load(self.func)
         return fn
+
+    def external(self, config: PipelineConfig) -> Any:
+        return _load(self.fingerprint)(config) if self.fingerprint else None
+
+
+def _load(ref: str | Callable[..., Any]) -> Any:
+    if callable(ref):
+        return ref
+    module, _, attr = ref.partition(":")
+    return getattr(importlib.import_module(module), attr)
 
 
 STAGES: tuple[Stage, ...] = (
     Stage("frames", "limbscan.stages.frames:extract_frames", ("frames",),
-          ("opencv-contrib-python-headless", "av"), "select sharp frames from the video/photos"),
+          ("opencv-contrib-python-headless", "av"), "select sharp frames from the video/photos",
+          fingerprint="limbscan.frames.video:fingerprint"),
     Stage("markers", "limbscan.stages.markers:map_markers", ("markers",),
-          ("opencv-contrib-python-headless", "scipy"), "ArUco marker map: scale and poses"),
+          ("opencv-contrib-python-headless", "scipy"), "ArUco marker map: scale and poses",
+          scan_keys=("markers",)),
     Stage("masks", "limbscan.stages.masks:segment", ("masks",),
-          ("onnxruntime", "opencv-contrib-python-headless"), "segment the limb and its base"),
+          ("onnxruntime", "opencv-contrib-python-headless"), "segment the limb and its base",
+          scan_keys=("markers",)),
     Stage("sfm", "limbscan.stages.sfm:reconstruct_sparse", ("sfm",), ("pycolmap",),
           "COLMAP structure-from-motion, aligned to the marker frame"),
     Stage("dense", "limbscan.stages.dense:reconstruct_dense", ("dense",),
-          ("open3d-cpu", "opencv-contrib-python-headless"), "dense surface reconstruction"),
+          ("open3d-cpu", "opencv-contrib-python-headless"), "dense surface reconstruction",
+          fingerprint="limbscan.dense.openmvs:fingerprint"),
     Stage("smooth", "limbscan.stages.smooth:smooth", ("smooth",), ("pymeshlab", "trimesh"),
           "clean-up and surface-preserving smoothing"),
     Stage("measure", "limbscan.stages.measure:measure", ("measure",), ("trimesh",),
-          "ROI volume, perimeters and exports"),
+          "ROI volume, perimeters and exports", scan_keys=("roi", "limb", "subject")),
 )
 
 STAGE_NAMES = tuple(s.name for s in STAGES)
@@ -88,89 +105,41 @@ def tool_versions(names: Sequence[str]) -> dict[str, str]:
     return out
 
 
-def _file_signature(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
+def input_signature(scan_input: ScanInput) -> dict[str, str]:
+    """SHA-256 of the media and camera.yaml (what the first stage reads; every later stage
+    sees them through the hash chain)."""
+    files = [scan_input.camera_yaml, *scan_input.media]
+    return {p.relative_to(scan_input.folder).as_posix(): file_sha256(p) for p in files}
 
 
-def input_signature(scan_input: ScanInput, with_media: bool) -> dict[str, str]:
-    files = [scan_input.camera_yaml]
-    if scan_input.scan_yaml is not None:
-        files.append(scan_input.scan_yaml)
-    if with_media:
-        files += list(scan_input.media)
-    return {str(p.relative_to(scan_input.folder)): _file_signature(p) for p in files}
-
-
-def stage_hash(stage: Stage, config: PipelineConfig, scan_input: ScanInput,
-               upstream: str, first: bool) -> str:
-    payload = {
+def stage_hash(stage: Stage, config: PipelineConfig, scan_input: ScanInput, upstream: str,
+               first: bool, external: Any = None) -> str:
+    """What a stage's output is a function of: its config sections, the scan.yaml fields it
+    reads, the media (first stage), the upstream chain (the stage before: its hash and the
+    content of its outputs), the tool versions and what else it depends on (``external``)."""
+    info = to_dict(scan_input.info)
+    payload: dict[str, Any] = {
         "stage": stage.name,
         "config": {k: to_dict(getattr(config, k)) for k in stage.config_keys},
-        "scan": to_dict(scan_input.info),
-        "inputs": input_signature(scan_input, with_media=first),
+        "scan": {k: info[k] for k in stage.scan_keys},
         "upstream": upstream,
         "tools": tool_versions(stage.tools),
     }
+    if first:
+        payload["inputs"] = input_signature(scan_input)
+    if external is not None:
+        payload["external"] = external
     text = json.dumps(payload, sort_keys=True, default=str)
     return hashlib.sha256(text.encode()).hexdigest()
 
 
+def chain_digest(done: dict[str, Any]) -> str:
+    """What the next stage builds on: this stage's hash and the content of its outputs."""
+    return hashlib.sha256(f"{done.get('hash')}:{done.get('outputs_digest')}".encode()).hexdigest()
+
+
 def read_done(scan: ScanFolder, stage: str) -> dict[str, Any] | None:
     return read_json_dict(scan.done_file(stage))
-
-
-class PeakMemory:
-    """Peak resident memory of this process (and finished children) during a block.
-
-    Resets the kernel's high-water mark through ``/proc/self/clear_refs`` where
-    allowed; otherwise samples ``VmRSS`` in a background thread.
-    """
-
-    def __init__(self) -> None:
-        self.peak_mb = 0.0
-        self._stop = threading.Event()
-        self._thread: threading.Thread | None = None
-        self._reset_ok = False
-
-    @staticmethod
-    def _status(field: str) -> float:
-        try:
-            for line in Path("/proc/self/status").read_text().splitlines():
-                if line.startswith(field + ":"):
-                    return float(line.split()[1]) / 1024.0
-        except OSError:
-            pass
-        return 0.0
-
-    def __enter__(self) -> PeakMemory:
-        try:
-            Path("/proc/self/clear_refs").write_text("5")
-            self._reset_ok = True
-        except OSError:
-            self._reset_ok = False
-        self._children_before = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024.0
-        self._sampled = self._status("VmRSS")
-        if not self._reset_ok:
-            self._thread = threading.Thread(target=self._sample, daemon=True)
-            self._thread.start()
-        return self
-
-    def _sample(self) -> None:
-        while not self._stop.wait(0.05):
-            self._sampled = max(self._sampled, self._status("VmRSS"))
-
-    def __exit__(self, *exc: object) -> None:
-        self._stop.set()
-        if self._thread is not None:
-            self._thread.join()
-        own = self._status("VmHWM") if self._reset_ok else self._sampled
-        children = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024.0
-        child_peak = children if children > self._children_before else 0.0
-        self.peak_mb = max(own, child_peak)
 
 
 @dataclass
@@ -211,60 +180,151 @@ def run_pipeline(
     to_stage: str | None = None,
     only: str | None = None,
     force: bool = False,
+    states: dict[str, str] | None = None,
 ) -> list[StageOutcome]:
-    """Run the selected stages in order, skipping those whose hash matches."""
+    """Run the selected stages in order under the work folder's lock.
+
+    A finished stage is skipped only when its ``done.json`` hash matches (config, inputs,
+    tools, and the chain of the stages before it, content included) and its outputs match
+    the manifest in ``done.json``; otherwise it is re-run. A stage outside the selection
+    must be current for a selected stage after it to run. ``states`` (when given) gets
+    each stage's state at the end: ``current``, ``stale`` (outputs from an earlier config
+    or upstream, or damaged) or ``missing``. ``result/`` is republished from the measure
+    stage when that is current and removed otherwise, also when a stage fails."""
     selected = {s.name for s in select_stages(stages, from_stage, to_stage, only)}
-    scan.create()
-    scan.clean_partials()
-    outcomes: list[StageOutcome] = []
-    upstream = ""
-    for i, stage in enumerate(stages):
-        if stage.name not in STAGE_FOLDERS:
-            raise StageError(stage.name, "has no work folder")
-        digest = stage_hash(stage, config, scan_input, upstream, first=(i == 0))
-        done = read_done(scan, stage.name)
-        if stage.name not in selected:
-            # Stages outside the selection keep their outputs; their recorded hash feeds
-            # the next stage so that a later stage still sees upstream changes.
-            if done is None and any(s.name in selected for s in stages[i + 1:]):
-                raise StageError(stage.name, "has not been run yet",
-                                 f"run it first (e.g. --from {stage.name})")
-            upstream = done["hash"] if done else digest
-            continue
-        if done is not None and done.get("hash") == digest and not force:
-            log.info("%-8s up to date, skipped", stage.name)
-            outcomes.append(StageOutcome(stage.name, "skipped", summary=done.get("summary", {})))
-            upstream = digest
-            continue
-        log.info("%-8s running: %s", stage.name, stage.description)
-        func = stage.resolve()
-        start = time.perf_counter()
+    states = {} if states is None else states
+    with WorkFolderLock(scan.work_dir):
+        scan.create()
+        scan.clean_partials()
+        externals = {s.name: s.external(config) for s in stages if s.name in selected}
+        outcomes: list[StageOutcome] = []
         try:
-            with PeakMemory() as mem, scan.building(stage.name) as out:
-                summary = func(scan, config, scan_input) or {}
-                write_json(out / "done.json", {
-                    "stage": stage.name, "hash": digest, "summary": summary,
-                    "seconds": round(time.perf_counter() - start, 3),
-                    "finished": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
-                    "config": {k: to_dict(getattr(config, k)) for k in stage.config_keys},
-                    "tools": tool_versions(stage.tools),
-                })
-        except LimbscanError as exc:
-            outcomes.append(StageOutcome(stage.name, "failed", time.perf_counter() - start,
-                                         error=exc.one_line()))
-            _write_timings(scan, outcomes)
-            raise
-        elapsed = time.perf_counter() - start
-        outcomes.append(StageOutcome(stage.name, "ran", elapsed, mem.peak_mb, summary))
-        log.info("%-8s done in %.1f s (peak %.0f MB)", stage.name, elapsed, mem.peak_mb)
-        _write_timings(scan, outcomes)
-        upstream = digest
-    _write_timings(scan, outcomes)
+            _run_stages(scan, config, scan_input, stages, selected, force, externals,
+                        outcomes, states)
+        finally:
+            for stage in stages:
+                states.setdefault(stage.name, "stale" if read_done(scan, stage.name) else "missing")
+            _write_timings(scan, outcomes, states)
+            if "measure" in states:
+                _publish(scan, current=states["measure"] == "current")
     return outcomes
 
 
-def _write_timings(scan: ScanFolder, outcomes: Sequence[StageOutcome]) -> None:
-    """Merge this run's figures into ``report/timings.json`` (stages not run keep theirs)."""
+def _external(stage: Stage, config: PipelineConfig, externals: dict[str, Any]) -> Any:
+    """A selected stage's fingerprint was taken before any work (a missing tool fails the
+    run at once); an unselected one's only decides whether it is current."""
+    if stage.name in externals:
+        return externals[stage.name]
+    try:
+        return stage.external(config)
+    except LimbscanError:
+        return {"unavailable": True}
+
+
+def _current(scan: ScanFolder, stage: Stage, expected: str) -> tuple[dict[str, Any] | None, str]:
+    """(done.json, "") when the stage's outputs are current; (done or None, why not)."""
+    done = read_done(scan, stage.name)
+    if done is None:
+        return None, ("its done.json is unreadable" if scan.done_file(stage.name).exists()
+                      else "it has not run yet")
+    if done.get("hash") != expected:
+        return done, "its config, inputs or an earlier stage changed"
+    problem = check_manifest(scan.final_stage_dir(stage.name), done.get("outputs"))
+    if problem:
+        return done, problem
+    return done, ""
+
+
+def _run_stages(scan: ScanFolder, config: PipelineConfig, scan_input: ScanInput,
+                stages: Sequence[Stage], selected: set[str], force: bool,
+                externals: dict[str, Any], outcomes: list[StageOutcome],
+                states: dict[str, str]) -> None:
+    chain = ""
+    for i, stage in enumerate(stages):
+        if stage.name not in STAGE_FOLDERS:
+            raise StageError(stage.name, "has no work folder")
+        expected = stage_hash(stage, config, scan_input, chain, first=(i == 0),
+                              external=_external(stage, config, externals))
+        done, why = _current(scan, stage, expected)
+        if stage.name not in selected:
+            if why:
+                states[stage.name] = "stale" if done else "missing"
+                if any(s.name in selected for s in stages[i + 1:]):
+                    if done is None:
+                        raise StageError(stage.name, "has not been run yet",
+                                         f"run it first (e.g. --from {stage.name})")
+                    raise StageError(stage.name, f"is not up to date ({why})",
+                                     f"run it again first (--from {stage.name})")
+                # nothing selected depends on it: the stages after it are stale too
+                for later in stages[i + 1:]:
+                    states[later.name] = "stale" if read_done(scan, later.name) else "missing"
+                return
+            states[stage.name] = "current"
+            assert done is not None
+            chain = chain_digest(done)
+            continue
+        if not why and not force:
+            assert done is not None
+            log.info("%-8s up to date, skipped", stage.name)
+            outcomes.append(StageOutcome(stage.name, "skipped", summary=done.get("summary", {})))
+            states[stage.name] = "current"
+            chain = chain_digest(done)
+            continue
+        if done is not None and why:
+            log.info("%-8s re-running: %s", stage.name, why)
+        done = _run_stage(scan, config, scan_input, stage, expected, outcomes)
+        states[stage.name] = "current"
+        chain = chain_digest(done)
+
+
+def _run_stage(scan: ScanFolder, config: PipelineConfig, scan_input: ScanInput, stage: Stage,
+               digest: str, outcomes: list[StageOutcome]) -> dict[str, Any]:
+    log.info("%-8s running: %s", stage.name, stage.description)
+    func = stage.resolve()
+    start = time.perf_counter()
+    try:
+        with PeakMemory() as mem, scan.building(stage.name) as out:
+            summary = func(scan, config, scan_input) or {}
+            manifest = build_manifest(out)
+            done = {
+                "stage": stage.name, "hash": digest, "summary": summary,
+                "seconds": round(time.perf_counter() - start, 3),
+                "finished": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+                "config": {k: to_dict(getattr(config, k)) for k in stage.config_keys},
+                "tools": tool_versions(stage.tools),
+                "outputs_digest": manifest_digest(manifest),
+                "outputs": manifest,
+            }
+            write_json(out / "done.json", done)
+    except LimbscanError as exc:
+        outcomes.append(StageOutcome(stage.name, "failed", time.perf_counter() - start,
+                                     error=exc.one_line()))
+        raise
+    except OSError as exc:
+        outcomes.append(StageOutcome(stage.name, "failed", time.perf_counter() - start,
+                                     error=str(exc)))
+        raise
+    elapsed = time.perf_counter() - start
+    outcomes.append(StageOutcome(stage.name, "ran", elapsed, mem.peak_mb, summary))
+    log.info("%-8s done in %.1f s (peak %.0f MB)", stage.name, elapsed, mem.peak_mb)
+    _write_timings(scan, outcomes)
+    return done
+
+
+def _publish(scan: ScanFolder, current: bool) -> None:
+    """``result/`` holds the measure stage's published files while that stage is current,
+    and nothing otherwise (never an old figure beside a newer upstream)."""
+    if current:
+        scan.publish_results()
+    elif scan.result_dir.exists() and any(scan.result_dir.iterdir()):
+        log.warning("result/ removed: the measure stage is not current (see report/timings.json)")
+        scan.clear_results()
+
+
+def _write_timings(scan: ScanFolder, outcomes: Sequence[StageOutcome],
+                   states: dict[str, str] | None = None) -> None:
+    """Merge this run's figures into ``report/timings.json`` (stages not run keep theirs)
+    with each stage's state (current / stale / missing) once the run is over."""
     path = scan.timings_file
     data = read_json_dict(path) or {}
     stages = data.get("stages", {}) if isinstance(data.get("stages"), dict) else {}
@@ -274,7 +334,13 @@ def _write_timings(scan: ScanFolder, outcomes: Sequence[StageOutcome]) -> None:
             continue
         stages[o.name] = {"status": o.status, "seconds": round(o.seconds, 3),
                           "peak_mb": round(o.peak_mb, 1), "error": o.error}
+    for name, state in (states or {}).items():
+        if name in stages:
+            stages[name]["state"] = state
     ordered = {n: stages[n] for n in STAGE_FOLDERS if n in stages}
-    total = sum(v["seconds"] for v in ordered.values())
+    total = sum(v.get("seconds", 0.0) for v in ordered.values())
     write_json(path, {"stages": ordered, "total_seconds": round(total, 3),
-                      "peak_mb": max((v["peak_mb"] for v in ordered.values()), default=0.0)})
+                      "peak_mb": max((v.get("peak_mb", 0.0) for v in ordered.values()),
+                                     default=0.0),
+                      "states": {n: (states or {}).get(n) for n in STAGE_FOLDERS
+                                 if (states or {}).get(n)}})

@@ -22,9 +22,9 @@ from xml.sax.saxutils import escape
 import cv2
 import numpy as np
 
-from limbscan.aruco import get_dictionary
 from limbscan.errors import InputError
 from limbscan.fileio import write_bytes, write_text
+from limbscan.markers.dictionary import get_dictionary
 
 PAGES: dict[str, tuple[float, float]] = {"A4": (210.0, 297.0), "A3": (297.0, 420.0),
                                          "letter": (215.9, 279.4)}
@@ -319,17 +319,3 @@ def render_view(texture: np.ndarray, texture_to_plane: np.ndarray, K: np.ndarray
     big = cv2.warpPerspective(texture, H, (width * f, height * f), flags=cv2.INTER_LINEAR,
                               borderMode=cv2.BORDER_CONSTANT, borderValue=background)
     return cv2.resize(big, (width, height), interpolation=cv2.INTER_AREA)
-
-
-def look_at(centre: np.ndarray, target: np.ndarray, up: tuple[float, float, float] = (0.0, 0.0, 1.0),
-            ) -> tuple[np.ndarray, np.ndarray]:
-    """Camera rotation and translation (OpenCV axes) at ``centre`` looking at ``target``."""
-    z = np.asarray(target, float) - np.asarray(centre, float)
-    z /= np.linalg.norm(z)
-    x = np.cross(z, np.asarray(up, float))
-    if np.linalg.norm(x) < 1e-9:
-        x = np.cross(z, np.array([0.0, 1.0, 0.0]))
-    x /= np.linalg.norm(x)
-    y = np.cross(z, x)
-    R = np.stack([x, y, z])
-    return R, -R @ np.asarray(centre, float)

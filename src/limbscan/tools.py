@@ -7,11 +7,13 @@ log's last lines.
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import os
 import shutil
 import subprocess
-from collections.abc import Sequence
+import sys
+from collections.abc import Iterator, Sequence
 from pathlib import Path
 
 from limbscan.errors import MissingToolError, ToolError
@@ -83,3 +85,34 @@ def run_tool(args: Sequence[str | Path], log_path: Path, cwd: Path | None = None
                             f"it ran longer than {timeout} s") from exc
     if proc.returncode != 0:
         raise ToolError(tool, proc.returncode, log_path, tail(log_path))
+
+
+@contextlib.contextmanager
+def native_stderr_to(path: Path) -> Iterator[None]:
+    """Send what native libraries print to the process's stderr (file descriptor 2, e.g.
+    COLMAP's bundle-adjustment reports, which bypass glog's own settings) to ``path``;
+    Python's own stderr, so the console log and the progress bars, stays where it was."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    try:
+        saved = os.dup(2)
+    except OSError:  # no stderr to redirect
+        yield
+        return
+    console = os.fdopen(saved, "w", buffering=1, encoding="utf-8", errors="replace")
+    handlers = [h for h in logging.getLogger("limbscan").handlers
+                if isinstance(h, logging.StreamHandler) and getattr(h, "_limbscan_console", False)]
+    old_streams = [h.setStream(console) for h in handlers]
+    old_stderr = sys.stderr
+    sys.stderr.flush()
+    with open(path, "ab") as log_file:
+        os.dup2(log_file.fileno(), 2)
+        sys.stderr = console
+        try:
+            yield
+        finally:
+            sys.stderr = old_stderr
+            os.dup2(saved, 2)
+            for h, old in zip(handlers, old_streams, strict=True):
+                if old is not None:
+                    h.setStream(old)
+            console.close()

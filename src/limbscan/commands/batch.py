@@ -14,10 +14,11 @@ from limbscan.batch import (
     discover_scans,
     run_dask,
     run_local,
-    work_for,
+    work_folders,
     write_results,
 )
 from limbscan.config import PRESETS
+from limbscan.errors import InputError
 from limbscan.runner import STAGE_NAMES
 
 log = logging.getLogger(__name__)
@@ -68,14 +69,20 @@ def print_table(results: list[ScanResult]) -> None:
 
 
 def main(args: argparse.Namespace) -> int:
+    if args.jobs < 1:
+        raise InputError(f"--jobs must be at least 1, got {args.jobs}",
+                         "give the number of scans to process at once, e.g. --jobs 2")
+    if args.threads < 0:
+        raise InputError(f"--threads must be 0 (automatic) or more, got {args.threads}")
     folders = discover_scans(args.source)
     cores = os.cpu_count() or 1
-    n_jobs = max(1, args.jobs)
+    n_jobs = args.jobs
     threads = args.threads if args.threads > 0 else max(1, cores // n_jobs)
-    jobs = [ScanJob(folder=str(f), work=str(work_for(f, args.work_root)), preset=args.preset,
+    jobs = [ScanJob(folder=str(f), work=str(w), preset=args.preset,
                     config_file=str(args.config.resolve()) if args.config else None,
                     from_stage=args.from_stage, to_stage=args.to_stage, force=args.force,
-                    threads=threads) for f in folders]
+                    threads=threads) for f, w in zip(folders, work_folders(folders, args.work_root),
+                                                     strict=True)]
     log.info("%d scan(s), %s", len(jobs),
              f"Dask scheduler {args.scheduler}" if args.scheduler else
              f"{n_jobs} local job(s) x {threads} thread(s)")

@@ -53,8 +53,10 @@ def main(args: argparse.Namespace) -> int:
 
     from limbscan.fileio import write_json, write_text
     from limbscan.inputs import RoiSpec
-    from limbscan.measurement import cut_roi_axial, load_mesh, measure_cut, plot_measurements
-    from limbscan.stages.measure import export_mesh
+    from limbscan.measure.figures import measure_cut
+    from limbscan.measure.plot import plot_measurements
+    from limbscan.measure.roi import cut_roi_axial
+    from limbscan.meshio import load_mesh, write_mesh
 
     if args.slices < 1:
         raise InputError(f"--slices must be at least 1, got {args.slices}")
@@ -84,7 +86,7 @@ def main(args: argparse.Namespace) -> int:
     if args.csv:
         write_text(args.csv, m.to_csv())
     if args.roi_mesh:
-        export_mesh(cut.mesh, args.roi_mesh)
+        write_mesh(cut.mesh, args.roi_mesh)
     if args.plot:
         limb = mesh.copy()
         limb.apply_transform(cut.frame)

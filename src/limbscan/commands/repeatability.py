@@ -85,7 +85,7 @@ def main(args: argparse.Namespace) -> int:
 
         sd = s.per_vertex_sd_mm
         vmax = float(np.nanpercentile(sd, 99)) if np.isfinite(sd).any() else 1.0
-        from limbscan import measurement
+        from limbscan.measure import frame as measurement
 
         png = render_views(
             rep.medoid,

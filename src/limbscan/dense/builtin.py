@@ -18,6 +18,7 @@ import numpy as np
 import trimesh
 from numpy.typing import NDArray
 
+from limbscan.config import DenseConfig
 from limbscan.dense.base import limb_silhouette, main_cluster
 from limbscan.dense.filter import consistency_filter
 from limbscan.dense.fusion import (
@@ -386,3 +387,13 @@ def fuse_depths(st: DepthStage, p: BuiltinParams) -> DenseResult:
 
 
 __all__ = ["BuiltinParams", "DenseResult", "View", "neighbours_by_angle", "reconstruct"]
+
+
+def builtin_params(cfg: DenseConfig) -> BuiltinParams:
+    """The built-in backend's parameters from the ``dense`` config section."""
+    return BuiltinParams(max_image_size=cfg.max_image_size, num_views=cfg.num_views,
+                         pairs_per_view=cfg.pairs_per_view,
+                         pair_angle_max_deg=cfg.pair_angle_max_deg, carve_views=cfg.carve_views,
+                         carve_votes=cfg.carve_votes,
+                         voxel_mm=cfg.voxel_mm, band_in_mm=cfg.band_mm,
+                         silhouette_margin_px=cfg.silhouette_margin_px, z_min_mm=cfg.z_min_mm)

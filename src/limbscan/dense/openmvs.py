@@ -12,10 +12,14 @@ import os
 import re
 import shutil
 import subprocess
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
+from limbscan.config import PipelineConfig
 from limbscan.errors import MissingToolError, StageError
+from limbscan.masks.export import export_masks_openmvs
 from limbscan.tools import INSTALL_HINTS, find_tool, run_tool
 
 log = logging.getLogger(__name__)
@@ -133,8 +137,6 @@ def prepare(job: OpenMVSJob, model_dir: Path, images_dir: Path, masks_dir: Path)
     """Lay out a fresh OpenMVS work folder from the COLMAP model, images and masks."""
     import pycolmap
 
-    from limbscan.stages.masks import export_masks_openmvs
-
     if job.work.exists():
         shutil.rmtree(job.work)
     (job.colmap_dir / "sparse").mkdir(parents=True)
@@ -152,17 +154,32 @@ def prepare(job: OpenMVSJob, model_dir: Path, images_dir: Path, masks_dir: Path)
     export_masks_openmvs(masks_dir, job.masks_dir)
 
 
-def run_openmvs(job: OpenMVSJob, tools: dict[str, Path], log_dir: Path) -> dict[str, str]:
-    """Run the three programs; return their versions. Raises ToolError with the log's last lines."""
+def run_openmvs(job: OpenMVSJob, tools: dict[str, Path], tool_log: Callable[[str], Path]
+                ) -> dict[str, str]:
+    """Run the three programs, each logging to ``tool_log(name)``; return their versions.
+    Raises ToolError with the log's last lines."""
     versions = {name: tool_version(path) for name, path in tools.items()}
-    run_tool(interface_command(tools["InterfaceCOLMAP"], job), log_dir / "05_dense_InterfaceCOLMAP.log",
+    run_tool(interface_command(tools["InterfaceCOLMAP"], job), tool_log("InterfaceCOLMAP"),
              cwd=job.work)
-    run_tool(densify_command(tools["DensifyPointCloud"], job),
-             log_dir / "05_dense_DensifyPointCloud.log", cwd=job.work)
-    run_tool(mesh_command(tools["ReconstructMesh"], job), log_dir / "05_dense_ReconstructMesh.log",
+    run_tool(densify_command(tools["DensifyPointCloud"], job), tool_log("DensifyPointCloud"),
+             cwd=job.work)
+    run_tool(mesh_command(tools["ReconstructMesh"], job), tool_log("ReconstructMesh"),
              cwd=job.work)
     for out in (job.dense_points, job.mesh):
         if not out.is_file():
             raise StageError("dense", f"OpenMVS finished without writing {out}",
-                             f"see the OpenMVS logs in {log_dir}")
+                             f"see the OpenMVS logs in {tool_log('ReconstructMesh').parent}")
     return versions
+
+
+def fingerprint(config: PipelineConfig) -> dict[str, Any]:
+    """What the dense stage's output depends on outside the config and the Python packages:
+    the backend ``auto`` resolves to and, for OpenMVS, each binary's version and size (so
+    installing, removing or rebuilding OpenMVS re-runs the stage)."""
+    tools = find_openmvs(required=False)
+    backend = choose_backend(config.dense.backend, tools is not None)
+    out: dict[str, Any] = {"backend": backend}
+    if backend == "openmvs" and tools is not None:
+        out["openmvs"] = {name: {"version": tool_version(path), "bytes": path.stat().st_size}
+                          for name, path in sorted(tools.items())}
+    return out

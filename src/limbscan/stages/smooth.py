@@ -2,7 +2,7 @@
 
 Reads ``scan.dense_mesh`` (05_dense/mesh.ply: mm, marker frame, z up from the base)
 and writes ``scan.smooth_mesh`` (06_mesh/limb.ply: the watertight limb above the base)
-and ``scan.smooth_report``. The mesh work is :func:`limbscan.smoothing.smooth_limb`.
+and ``scan.smooth_report``. The mesh work is :func:`limbscan.smooth.mesh.smooth_limb`.
 """
 
 from __future__ import annotations
@@ -13,12 +13,11 @@ import sys
 from typing import Any
 
 from limbscan.config import PipelineConfig, to_dict
-from limbscan.errors import InputError, StageError
-from limbscan.fileio import atomic_path, write_json
+from limbscan.errors import StageError
 from limbscan.inputs import ScanInput
-from limbscan.measurement import boundary_loops, load_mesh
+from limbscan.measure.meshes import boundary_loops
 from limbscan.scanfolder import ScanFolder
-from limbscan.smoothing import smooth_limb
+from limbscan.smooth.mesh import smooth_limb
 
 log = logging.getLogger(__name__)
 
@@ -30,14 +29,7 @@ def smooth(scan: ScanFolder, config: PipelineConfig, scan_input: ScanInput) -> d
         # shared machines; OMP_WAIT_POLICY=PASSIVE is set by limbscan/__init__.py)
         os.environ.setdefault("OMP_NUM_THREADS", str(config.runtime.n_threads()))
     src = scan.dense_mesh
-    if not src.is_file():
-        raise StageError("smooth", f"the dense mesh {src} is missing",
-                         "run stage dense first (limbscan run --from dense)")
-    try:
-        raw = load_mesh(src)
-    except InputError as exc:
-        raise StageError("smooth", exc.message,
-                         "re-run stage dense (limbscan run --from dense --force)") from exc
+    raw = scan.load_dense_mesh()
     log.info("smoothing %s (%d faces): %d iterations, max normal angle %.0f deg",
              src.name, len(raw.faces), cfg.iterations, cfg.angle_deg)
     result = smooth_limb(raw, cfg)
@@ -46,14 +38,13 @@ def smooth(scan: ScanFolder, config: PipelineConfig, scan_input: ScanInput) -> d
     if not mesh.is_watertight:
         loops, _ = boundary_loops(mesh)
         largest = max((len(lp) for lp in loops), default=0)
-        write_json(scan.smooth_report, report)
+        scan.save_report("smooth", report)
         raise StageError("smooth", f"the smoothed limb still has {len(loops)} hole(s) "
                          f"(the largest bounded by {largest} edges), so its volume is undefined",
                          f"raise smooth.max_hole_edges (now {cfg.max_hole_edges}) above "
                          f"{largest}, or improve the dense reconstruction")
-    with atomic_path(scan.smooth_mesh) as tmp:
-        mesh.export(tmp, file_type="ply")
-    write_json(scan.smooth_report, report)
+    scan.save_limb_mesh(mesh)
+    scan.save_report("smooth", report)
     summary = {"faces": len(mesh.faces), "volume_ml": round(float(mesh.volume) / 1000.0, 2),
                "height_mm": round(float(mesh.vertices[:, 2].max()), 1)}
     log.info("smoothed limb: %d faces, %.1f mL, %.1f mm tall", summary["faces"],

@@ -1,4 +1,5 @@
-"""Camera intrinsics and handheld acquisition paths around the phantom.
+"""Camera intrinsics, camera placement (:func:`look_at`) and handheld acquisition paths
+around the phantom.
 
 Poses follow OpenCV: ``x_cam = R @ X_world + t``, x right, y down, z forward.
 """
@@ -43,14 +44,23 @@ def intrinsics(width: int, height: int, focal_equiv_mm: float, distortion: tuple
     return CameraIntrinsics("OPENCV", width, height, f, f, cx, cy, k1, k2, 0.0, 0.0, 0.0)
 
 
-def look_at(centre: np.ndarray, target: np.ndarray) -> np.ndarray:
-    """Rotation (world -> camera) of a camera at ``centre`` looking at ``target``, level horizon."""
-    f = target - centre
-    f = f / np.linalg.norm(f)
-    right = np.cross(f, [0.0, 0.0, 1.0])
-    right /= np.linalg.norm(right)
-    down = np.cross(f, right)
-    return np.stack([right, down, f])
+def look_at(centre: np.ndarray, target: np.ndarray, up: tuple[float, float, float] = (0.0, 0.0, 1.0),
+            ) -> tuple[np.ndarray, np.ndarray]:
+    """World-to-camera ``(R, t)`` (``x_cam = R X + t``, OpenCV axes) of a camera at ``centre``
+    looking at ``target``, level horizon: the image's x axis is perpendicular to ``up`` (to
+    world y when the camera looks along ``up``).
+
+    The one camera-placement helper of the synthetic scans, the test scenes
+    (:mod:`limbscan.synth.scenes`) and the tests' board renders."""
+    z = np.asarray(target, float) - np.asarray(centre, float)
+    z /= np.linalg.norm(z)
+    x = np.cross(z, np.asarray(up, float))
+    if np.linalg.norm(x) < 1e-9:
+        x = np.cross(z, np.array([0.0, 1.0, 0.0]))
+    x /= np.linalg.norm(x)
+    y = np.cross(z, x)
+    R = np.stack([x, y, z])
+    return R, -R @ np.asarray(centre, float)
 
 
 class Jitter:
@@ -96,7 +106,7 @@ def ring_path(rng: np.random.Generator, n_frames: int, fps: float, distance_mm: 
         centre = target + dist * np.array([math.cos(elev) * math.cos(az), math.cos(elev) * math.sin(az),
                                            math.sin(elev)])
         centre = centre + jitter_mm * j[:3]
-        R0 = look_at(centre, target)
+        R0, _ = look_at(centre, target)
         dR = Rotation.from_rotvec(np.radians(jitter_deg) * j[3:6] * np.array([1.0, 1.0, 1.6])).as_matrix()
         R = dR @ R0
         poses.append(Pose(R=R, t=-R @ centre, ring=round(level)))
@@ -118,7 +128,7 @@ def still_poses(rng: np.random.Generator, n_shots: int, distance_mm: float, aim_
             centre = np.array([0.0, 0.0, aim_z_mm]) + dist * np.array(
                 [math.cos(elev) * math.cos(az), math.cos(elev) * math.sin(az), math.sin(elev)])
             centre = centre + rng.normal(0, jitter_mm, 3)
-            R0 = look_at(centre, target)
+            R0, _ = look_at(centre, target)
             dR = Rotation.from_rotvec(np.radians(jitter_deg) * rng.normal(0, 0.5, 3)).as_matrix()
             R = dR @ R0
             poses.append(Pose(R=R, t=-R @ centre, ring=ring))

@@ -1,7 +1,7 @@
 """``limbscan compare`` logic: align a test mesh onto a reference and compute the
 paper's accuracy metrics inside the reference's ROI.
 
-The ROI is cut on the *reference* with :mod:`limbscan.measurement` (same definition
+The ROI is cut on the *reference* with :mod:`limbscan.measure` (same definition
 as ``limbscan measure``); its cut plane and slice heights, in the reference's axial
 frame, are then applied unchanged to the registered test mesh, so volumes and
 perimeters of both are measured on identical planes."""
@@ -17,9 +17,11 @@ from typing import Any
 import numpy as np
 import trimesh
 
-from limbscan import measurement
 from limbscan.errors import InputError
 from limbscan.inputs import RoiSpec
+from limbscan.measure.figures import Measurements, measure_cut, slice_perimeters
+from limbscan.measure.frame import Axis, limb_frame
+from limbscan.measure.roi import cut_roi_axial
 from limbscan.validation.meshes import check_units, load_mesh
 from limbscan.validation.metrics import SurfaceComparison, surface_metrics
 from limbscan.validation.registration import Registration, identity_registration, register
@@ -37,8 +39,8 @@ class CompareOptions:
     """Register the test mesh onto the reference (FPFH + RANSAC, multi-scale ICP)."""
     roi: RoiSpec = field(default_factory=RoiSpec)
     """ROI applied to the reference (as in ``limbscan measure``)."""
-    axis: measurement.Axis = "base-normal"
-    """Limb axis of the reference's axial frame (see :mod:`limbscan.measurement`)."""
+    axis: Axis = "base-normal"
+    """Limb axis of the reference's axial frame (see :mod:`limbscan.measure`)."""
     n_slices: int = 10
     """Axial slices for the perimeter errors."""
     max_distance_mm: float = 10.0
@@ -54,8 +56,8 @@ class Comparison:
     options: CompareOptions
     registration: Registration
     surface: SurfaceComparison
-    ref_measurements: measurement.Measurements | None
-    test_measurements: measurement.Measurements | None
+    ref_measurements: Measurements | None
+    test_measurements: Measurements | None
     volume_error_pct: float | None
     perimeter_errors_pct: list[float]
     warnings: list[str]
@@ -155,7 +157,7 @@ _GEOMETRY_PROBLEMS = ("watertight", "hole", "winding", "manifold", "not closed",
 
 
 def _plain_cut_height(z: np.ndarray, roi: RoiSpec, frame: np.ndarray, axis: str) -> float:
-    """The cut height as :mod:`limbscan.measurement` defines it, for a mesh it cannot cut."""
+    """The cut height as :mod:`limbscan.measure` defines it, for a mesh it cannot cut."""
     zmin, zmax = float(z.min()), float(z.max())
     if roi.length_mm is not None:
         cut = zmax - float(roi.length_mm)
@@ -170,7 +172,7 @@ def _plain_cut_height(z: np.ndarray, roi: RoiSpec, frame: np.ndarray, axis: str)
 
 def _ref_roi(
     ref: trimesh.Trimesh, options: CompareOptions, warnings: list[str]
-) -> tuple[np.ndarray, float, measurement.Measurements | None, RoiSpec]:
+) -> tuple[np.ndarray, float, Measurements | None, RoiSpec]:
     """Frame, cut height, measurements of the reference ROI, and the ROI to apply to the
     test (the same plane, as a height in the reference's axial frame).
 
@@ -178,10 +180,10 @@ def _ref_roi(
     the surface metrics: the cut height is then taken from the ROI definition and
     VErel/perimeters are left out with a warning. ROI definitions that do not fit the
     reference (longer than the limb, above its distal end) are errors."""
-    frame = measurement.limb_frame(ref, options.axis)
+    frame = limb_frame(ref, options.axis)
     try:
-        cut = measurement.cut_roi_axial(ref, options.roi, options.axis, frame)
-        ref_m = measurement.measure_cut(cut, options.n_slices, options.axis)
+        cut = cut_roi_axial(ref, options.roi, options.axis, frame)
+        ref_m = measure_cut(cut, options.n_slices, options.axis)
     except InputError as exc:
         if not any(word in exc.message for word in _GEOMETRY_PROBLEMS):
             raise InputError(f"REF: {exc.message}", exc.hint) from exc
@@ -245,16 +247,16 @@ def compare_meshes(
             "the metrics cover the matched part only"
         )
 
-    test_m: measurement.Measurements | None = None
+    test_m: Measurements | None = None
     v_err: float | None = None
     per_err: list[float] = []
     if ref_m is not None:
         try:
-            cut_t = measurement.cut_roi_axial(aligned, test_roi, options.axis, frame)
-            whole_t = measurement.measure_cut(cut_t, 1, options.axis)
+            cut_t = cut_roi_axial(aligned, test_roi, options.axis, frame)
+            whole_t = measure_cut(cut_t, 1, options.axis)
             heights = [s.height_mm for s in ref_m.slices]
-            slices_t = measurement.slice_perimeters(aligned, heights, options.axis, frame)
-            test_m = measurement.Measurements(
+            slices_t = slice_perimeters(aligned, heights, options.axis, frame)
+            test_m = Measurements(
                 volume_ml=whole_t.volume_ml,
                 surface_area_cm2=whole_t.surface_area_cm2,
                 roi_length_mm=whole_t.roi_length_mm,

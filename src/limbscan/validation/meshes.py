@@ -8,8 +8,8 @@ from pathlib import Path
 import numpy as np
 import trimesh
 
-from limbscan import measurement
 from limbscan.errors import InputError
+from limbscan.meshio import load_mesh as read_mesh
 
 log = logging.getLogger(__name__)
 
@@ -18,14 +18,14 @@ _KNOWN_FACTORS = (10.0, 25.4, 1000.0)
 
 
 def load_mesh(path: Path, role: str = "mesh", scale: float = 1.0) -> trimesh.Trimesh:
-    """Read a triangle mesh in millimetres with :func:`limbscan.measurement.load_mesh`
+    """Read a triangle mesh in millimetres with :func:`limbscan.meshio.load_mesh`
     (merged, cleaned, consistently wound, outward normals when closed).
 
     ``role`` names the mesh in error messages ("TEST", "REF"); ``scale``
     multiplies the coordinates (e.g. 1000 for a mesh in metres). Raises a one-line
     :class:`InputError` for a missing, unreadable or empty file."""
     try:
-        mesh = measurement.load_mesh(Path(path))
+        mesh = read_mesh(Path(path))
     except InputError as exc:
         raise InputError(f"{role}: {exc.message}", exc.hint) from exc
     if len(mesh.faces) == 0 or len(mesh.vertices) < 3:

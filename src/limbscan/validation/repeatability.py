@@ -17,8 +17,8 @@ from typing import Any
 import numpy as np
 import trimesh
 
-from limbscan import measurement
 from limbscan.logs import progress
+from limbscan.measure.roi import roi_vertex_mask
 from limbscan.validation.metrics import Surface, radial_errors
 from limbscan.validation.registration import Registration, identity_registration, register
 
@@ -214,7 +214,7 @@ def roi_region(options: Any, warnings: list[str]) -> Callable[[trimesh.Trimesh],
 
     def in_roi(med: trimesh.Trimesh) -> np.ndarray:
         try:
-            return measurement.roi_vertex_mask(med, options.roi, options.axis)
+            return roi_vertex_mask(med, options.roi, options.axis)
         except InputError as exc:
             warnings.append(f"surface repeatability over the whole medoid: {exc.one_line()}")
             return np.ones(len(med.vertices), bool)

@@ -51,10 +51,10 @@ import trimesh
 import yaml
 from scipy import stats
 
-from limbscan import measurement
 from limbscan.errors import InputError
 from limbscan.fileio import read_json, write_bytes, write_json, write_text
 from limbscan.logs import progress
+from limbscan.measure.frame import limb_frame
 from limbscan.validation.accuracy import CompareOptions, compare_meshes
 from limbscan.validation.meshes import load_mesh
 from limbscan.validation.render import box_plots, render_views
@@ -328,7 +328,7 @@ def run_study(table: StudyTable, out: Path, options: CompareOptions, repeat_min:
                 png = render_views(
                     aligned[surf.medoid_index],
                     sd,
-                    measurement.limb_frame(ref, options.axis),
+                    limb_frame(ref, options.axis),
                     f"{modality} / {model}: per-vertex SD over {len(aligned) - 1} repeats",
                     "SD (mm)",
                     cmap="viridis",

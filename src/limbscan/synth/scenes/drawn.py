@@ -18,6 +18,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from limbscan.synth.cameras import look_at
 from limbscan.tools import find_tool
 
 
@@ -42,19 +43,17 @@ class Scene:
                          [0, self.focal, (self.height - 1) / 2], [0, 0, 1.0]])
 
 
-def look_at(azimuth_deg: float, elevation_deg: float, distance: float,
-            target: tuple[float, float, float] = (0.0, 0.0, 80.0)) -> tuple[np.ndarray, np.ndarray]:
-    """World-to-camera ``(R, t)`` (OpenCV axes) of a camera orbiting the target."""
+ORBIT_TARGET = (0.0, 0.0, 80.0)
+"""The point the :func:`orbit` cameras look at (mm): the body's middle."""
+
+
+def orbit_centre(azimuth_deg: float, elevation_deg: float, distance: float,
+                 target: tuple[float, float, float] = ORBIT_TARGET) -> np.ndarray:
+    """Centre of a camera orbiting ``target`` at ``distance``; place it with
+    :func:`limbscan.synth.cameras.look_at` (``look_at(orbit_centre(...), target)``)."""
     a, e = np.radians(azimuth_deg), np.radians(elevation_deg)
     tgt = np.asarray(target, float)
-    C = tgt + distance * np.array([np.cos(e) * np.cos(a), np.cos(e) * np.sin(a), np.sin(e)])
-    z = tgt - C
-    z /= np.linalg.norm(z)
-    x = np.cross(z, [0.0, 0.0, 1.0])
-    x /= np.linalg.norm(x)
-    y = np.cross(z, x)
-    R = np.stack([x, y, z])
-    return R, -R @ C
+    return tgt + distance * np.array([np.cos(e) * np.cos(a), np.cos(e) * np.sin(a), np.sin(e)])
 
 
 def _ground_texture(seed: int, size: int = 1024) -> np.ndarray:
@@ -223,8 +222,9 @@ def motion_blur(img: np.ndarray, length_px: float, angle_deg: float) -> np.ndarr
 def orbit(n: int, elevation_deg: float = 30.0, distance: float = 750.0, turns: float = 1.0
           ) -> list[tuple[np.ndarray, np.ndarray]]:
     """``n`` camera poses on a circle around the scene."""
-    return [look_at(360.0 * turns * i / n, elevation_deg + 6.0 * np.sin(2 * np.pi * i / n),
-                    distance) for i in range(n)]
+    target = np.asarray(ORBIT_TARGET, float)
+    return [look_at(orbit_centre(360.0 * turns * i / n, elevation_deg + 6.0 * np.sin(2 * np.pi * i / n),
+                                 distance), target) for i in range(n)]
 
 
 def write_video(path: Path, frames: Iterable[np.ndarray], fps: float, size: tuple[int, int],

@@ -11,6 +11,7 @@ import numpy as np
 import trimesh
 
 from limbscan.dense.views import View
+from limbscan.synth.cameras import look_at
 
 CENTER = np.array([3.0, -2.0, 0.0])
 AXES = np.array([45.0, 38.0, 110.0])
@@ -27,16 +28,6 @@ def _texture(p: np.ndarray, rng_seed: int = 7) -> np.ndarray:
             val += np.sin(p @ k + rng.uniform(0, 2 * np.pi)) * (wavelength ** 0.3)
     val = (val - val.min()) / max(np.ptp(val), 1e-9) if len(val) else val
     return val
-
-
-def look_at(center: np.ndarray, target: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    z = target - center
-    z /= np.linalg.norm(z)
-    x = np.cross(z, np.array([0.0, 0.0, 1.0]))
-    x /= np.linalg.norm(x)
-    y = np.cross(z, x)
-    R = np.stack([x, y, z])
-    return R, -R @ center
 
 
 def render(K: np.ndarray, R: np.ndarray, t: np.ndarray, w: int, h: int, ss: int = 2

@@ -19,6 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
+from limbscan.config import PipelineConfig
 from limbscan.errors import InputError, ToolError
 from limbscan.tools import find_tool
 
@@ -225,3 +226,21 @@ def stream_frames(info: VideoInfo, size: tuple[int, int] | None = None, gray: bo
         raise ToolError("ffmpeg", rc, log_path,
                         [f"decoded {n} of {len(wanted)} selected frames", *stderr.splitlines()[-2:]],
                         f"the video {info.path} decodes differently on a second pass; re-export it")
+
+
+def fingerprint(config: PipelineConfig) -> dict[str, str]:
+    """The ffmpeg (and ffprobe) that decode the video: part of stage A's hash, since
+    another decoder build can give other pixels."""
+    out = {}
+    for name in ("ffmpeg", "ffprobe"):
+        tool = find_tool(name, required=False)
+        if tool is None:
+            out[name] = "absent"
+            continue
+        try:
+            proc = subprocess.run([str(tool), "-version"], capture_output=True, text=True,
+                                  timeout=30, check=False)
+            out[name] = (proc.stdout.splitlines() or ["unknown"])[0][:120]
+        except (OSError, subprocess.TimeoutExpired):
+            out[name] = "unknown"
+    return out

@@ -17,7 +17,7 @@ offset do not matter) finds where the reference patch lies in it. The refined
 observation is the projection of the surface point under the aligned position. The
 reference keypoint itself is kept: all views then mark the surface point the reference
 sees. Points are re-triangulated afterwards by a bundle adjustment with the poses held
-(:func:`limbscan.colmap_sfm.adjust_points`). A plane warp (the homography) was tried first:
+(:func:`limbscan.sfm.adjust.adjust_points`). A plane warp (the homography) was tried first:
 on curved skin its patches' rims land off the surface in the other views, which biased
 the alignment as SIFT was biased (sfm test scene: 0.081 mm unrefined, plane 0.151 at
 6 px patches, quadric 0.041).

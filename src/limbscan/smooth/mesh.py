@@ -38,7 +38,8 @@ import trimesh
 
 from limbscan.config import SmoothConfig
 from limbscan.errors import StageError
-from limbscan.measurement import boundary_loops, cap_planar_holes, clean_mesh, close_below
+from limbscan.measure.meshes import boundary_loops, cap_planar_holes, close_below
+from limbscan.meshio import clean_mesh
 
 log = logging.getLogger(__name__)
 

@@ -1,4 +1,4 @@
-"""A small rendered test scene for the `sfm` stage (used until `limbscan synth` scans exist).
+"""A small rendered test scene for the `sfm` stage (tests, ``bench_sfm.py --test-scene``).
 
 A limb-like solid of revolution on a flat base, both with a 3-D solid noise texture
 (so no UV mapping is needed), ray-cast with trimesh/embree at a low resolution
@@ -20,6 +20,7 @@ import numpy as np
 import trimesh
 
 from limbscan.scanfolder import ScanFolder, frame_name
+from limbscan.synth.cameras import look_at
 
 WIDTH, HEIGHT = 480, 270
 FX = FY = 420.0
@@ -78,17 +79,6 @@ def texture(points: np.ndarray, seed: int) -> np.ndarray:
          + 0.35 * solid_noise(points, 2.0, seed + 2))
     t = (t - t.mean()) / (t.std() + 1e-9)
     return np.clip(0.5 + 0.22 * t, 0.0, 1.0)
-
-
-def look_at(centre: np.ndarray, target: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """R, t (x_cam = R X + t, OpenCV axes) of a camera at ``centre`` looking at ``target``."""
-    z = target - centre
-    z /= np.linalg.norm(z)
-    x = np.cross(z, [0.0, 0.0, 1.0])
-    x /= np.linalg.norm(x)
-    y = np.cross(z, x)
-    R = np.stack([x, y, z])
-    return R, -R @ centre
 
 
 @dataclass
@@ -234,17 +224,3 @@ def write_scan(root: Path, cameras: list[tuple[np.ndarray, np.ndarray]], scene: 
     (root / "truth.json").write_text(json.dumps({"frames": truth}))
     return inp, scan
 
-
-def test_render_projects_consistently() -> None:
-    """The mask edge of the limb seen from the side matches its projected silhouette."""
-    scene = Scene(limb_mesh(), base_mesh(radius=60.0))
-    R, t = look_at(np.array([400.0, 0.0, 75.0]), np.array([0.0, 0.0, 75.0]))
-    img, msk = scene.render(R, t)
-    assert img.shape == (HEIGHT, WIDTH) and msk.dtype == np.uint8
-    # the limb's widest radius (45 mm at z=0) sits 400 mm away: projected half-width in px
-    row = msk[int(CY)]
-    cols = np.flatnonzero(row)
-    half = (cols.max() - cols.min() + 1) / 2.0
-    expected = FX * 45.0 * (1 - 0.25 * 0.5) / np.sqrt(400.0**2 - (45.0 * 0.875) ** 2)
-    assert abs(half - expected) < 2.0
-    assert img[msk > 0].std() > 20  # textured
