@@ -154,8 +154,17 @@ def load_camera(path: Path) -> CameraIntrinsics:
     cam = from_dict(CameraIntrinsics, load_yaml(path), str(path))
     if cam.width <= 0 or cam.height <= 0:
         raise ConfigError(f"{path}: 'width' and 'height' must be positive image sizes")
+    if max(cam.width, cam.height) > MAX_IMAGE_SIDE:
+        raise ConfigError(f"{path}: an image of {cam.width}x{cam.height} pixels is not a camera's",
+                          f"give the image size in pixels (at most {MAX_IMAGE_SIDE} a side)")
     if cam.fx <= 0 or cam.fy <= 0:
         raise ConfigError(f"{path}: 'fx' and 'fy' must be positive focal lengths in pixels")
+    if max(cam.fx, cam.fy) > 100 * max(cam.width, cam.height):
+        raise ConfigError(f"{path}: focal length {max(cam.fx, cam.fy):g} px is over 100 times "
+                          f"the image size", "give fx, fy in pixels (e.g. from limbscan calibrate)")
+    if np.any(np.abs(cam.dist) > 100):
+        raise ConfigError(f"{path}: distortion coefficients {cam.dist.tolist()} are not a lens's",
+                          "recalibrate with limbscan calibrate")
     if not (0 < cam.cx < cam.width and 0 < cam.cy < cam.height):
         raise ConfigError(f"{path}: principal point ({cam.cx}, {cam.cy}) lies outside the "
                           f"{cam.width}x{cam.height} image")
