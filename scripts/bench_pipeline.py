@@ -9,9 +9,13 @@ thresholds. Rendered scans are cached in ``bench/cache/`` (git-ignored).
     .venv/bin/python scripts/bench_pipeline.py --presets ci
     .venv/bin/python scripts/bench_pipeline.py --presets ci video --phantoms tt-conical
     .venv/bin/python scripts/bench_pipeline.py --presets ci --config overrides.yaml --out /tmp/b
+    .venv/bin/python scripts/bench_pipeline.py --presets video --duration 30 --phantoms tt-conical
 
 ``--config`` lays a YAML file of config overrides over each preset (``limbscan run
---config``), to measure a setting end to end before it goes into a preset.
+--config``), to measure a setting end to end before it goes into a preset (its runs get
+work folders of their own, so a scan's runs with and without it sit side by side).
+``--duration`` renders shorter video paths (e.g. 30 s instead of the ``video`` preset's
+two minutes) for quicker comparisons.
 """
 
 from __future__ import annotations
@@ -48,23 +52,27 @@ def _find(d: dict[str, Any], *names: str) -> Any:
     return None
 
 
-def run_one(phantom: str, preset: str, seed: int, out: Path, config: Path | None = None
-            ) -> dict[str, Any]:
+def run_one(phantom: str, preset: str, seed: int, out: Path, config: Path | None = None,
+            duration: float | None = None) -> dict[str, Any]:
     from limbscan.errors import LimbscanError
     from limbscan.inputs import InputFolder
     from limbscan.pipeline import compare_with_truth, run_scan
     from limbscan.scanfolder import ScanFolder
     from limbscan.synth import synthesize
 
-    scan = out / "cache" / f"{_short(phantom)}-{preset}-{seed}"
-    work = out / "work" / f"{_short(phantom)}-{preset}-{seed}"
+    name = f"{_short(phantom)}-{preset}{f'{duration:g}s' if duration else ''}-{seed}"
+    scan = out / "cache" / name
+    work = out / "work" / (name + (f"-{config.stem}" if config else ""))
     row: dict[str, Any] = {"phantom": _short(phantom), "preset": preset, "seed": seed}
+    if duration:
+        row["duration_s"] = duration
     if config:
         row["config"] = str(config)
     t0 = time.perf_counter()
     if not InputFolder(scan).has_ground_truth():
         try:
-            synthesize(phantom, scan, preset=preset, seed=seed)
+            synthesize(phantom, scan, preset=preset, seed=seed,
+                       **({"duration_s": duration} if duration else {}))
         except LimbscanError as exc:
             return {**row, "status": f"synth failed ({exc.one_line()})"}
     row["render_s"] = round(time.perf_counter() - t0, 1)
@@ -117,6 +125,8 @@ def main() -> int:
     ap.add_argument("--presets", nargs="+", default=["ci"], help="presets to run (ci, video, ...)")
     ap.add_argument("--phantoms", nargs="+", default=PHANTOMS, help="phantoms (default: all)")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--duration", type=float, default=None, metavar="S",
+                    help="video path length of the rendered scans (default: the preset's)")
     ap.add_argument("--out", type=Path, default=ROOT / "bench")
     ap.add_argument("--config", type=Path, default=None,
                     help="YAML config overrides laid over each preset (limbscan run --config)")
@@ -127,7 +137,8 @@ def main() -> int:
     for preset in args.presets:
         for phantom in args.phantoms:
             print(f"== {phantom} / {preset}", file=sys.stderr)
-            rows.append(run_one(phantom, preset, args.seed, args.out, args.config))
+            rows.append(run_one(phantom, preset, args.seed, args.out, args.config,
+                                args.duration))
             (args.out / "results.json").write_text(json.dumps(rows, indent=2, default=str))
             (args.out / "results.md").write_text(to_markdown(rows))
     print(to_markdown(rows))
