@@ -57,6 +57,19 @@ SOURCES: dict[str, dict[str, str]] = {
                  "`scan.yaml` ROI (cut 25 mm above the base for TT, 35 mm for TF). Writes "
                  "`bench/results.{json,md}`.",
     },
+    "results_before_redesign.json": {
+        "title": "End to end, `ci` preset, before the redesign (the same renders as `results.json`)",
+        "render": "pipeline",
+        "doc": "docs/stages/validation.md",
+        "command": "git worktree add ../base BASE   # BASE: the last commit before the redesign\n"
+                   "PYTHONPATH=../base/src .venv/bin/python ../base/scripts/bench_pipeline.py "
+                   "--presets ci --out OUT\ncp OUT/results.json bench/results_before_redesign.json",
+        "about": "The code before the stages were split into packages and the work folder "
+                 "became self-verifying, on the renders `results.json` was measured on; the "
+                 "machine was busy with other work, so its times are not comparable. "
+                 "Accuracy agrees within COLMAP's thread-order spread (the largest change: "
+                 "tt-cylindrical's Hausdorff 1.51 -> 1.77 mm).",
+    },
     "results_video.json": {
         "title": "End to end, `video` preset",
         "render": "pipeline",
