@@ -283,3 +283,29 @@ def test_help_lists_every_option(capsys: pytest.CaptureFixture[str]) -> None:
     proc = subprocess.run([sys.executable, "-m", "limbscan.cli", "--help"], capture_output=True,
                           text=True, check=False)
     assert proc.returncode == 0 and "limbscan" in proc.stdout
+
+
+def test_native_stderr_goes_to_the_log_and_the_console_log_stays(tmp_path: Path,
+                                                                 capfd: pytest.CaptureFixture[str]
+                                                                 ) -> None:
+    import io
+    import logging
+    import os
+
+    from limbscan.logs import setup_console
+    from limbscan.tools import native_stderr_to
+
+    setup_console()
+    handler = next(h for h in logging.getLogger("limbscan").handlers
+                   if getattr(h, "_limbscan_console", False))
+    closed = io.StringIO()
+    closed.close()
+    handler.setStream(closed)     # a console stream closed under it (an earlier test's capture)
+    log = tmp_path / "tool.log"
+    with native_stderr_to(log):
+        os.write(2, b"native line from a C library\n")
+        logging.getLogger("limbscan.test").warning("python line")
+    assert handler.stream is closed                    # put back as it was
+    assert "native line from a C library" in log.read_text()
+    assert "native line" not in capfd.readouterr().err
+    setup_console()

@@ -15,6 +15,7 @@ import subprocess
 import sys
 from collections.abc import Iterator, Sequence
 from pathlib import Path
+from typing import Any
 
 from limbscan.errors import MissingToolError, ToolError
 
@@ -101,9 +102,12 @@ def native_stderr_to(path: Path) -> Iterator[None]:
     console = os.fdopen(saved, "w", buffering=1, encoding="utf-8", errors="replace")
     handlers = [h for h in logging.getLogger("limbscan").handlers
                 if isinstance(h, logging.StreamHandler) and getattr(h, "_limbscan_console", False)]
-    old_streams = [h.setStream(console) for h in handlers]
+    # swap the streams without flushing the old ones (one may be closed already, e.g. a
+    # captured stream of an earlier test)
+    old_streams = [_swap_stream(h, console) for h in handlers]
     old_stderr = sys.stderr
-    sys.stderr.flush()
+    with contextlib.suppress(ValueError, OSError):
+        sys.stderr.flush()
     with open(path, "ab") as log_file:
         os.dup2(log_file.fileno(), 2)
         sys.stderr = console
@@ -113,6 +117,14 @@ def native_stderr_to(path: Path) -> Iterator[None]:
             sys.stderr = old_stderr
             os.dup2(saved, 2)
             for h, old in zip(handlers, old_streams, strict=True):
-                if old is not None:
-                    h.setStream(old)
+                _swap_stream(h, old)
             console.close()
+
+
+def _swap_stream(handler: logging.StreamHandler, stream: Any) -> Any:
+    handler.acquire()
+    try:
+        old, handler.stream = handler.stream, stream
+    finally:
+        handler.release()
+    return old
