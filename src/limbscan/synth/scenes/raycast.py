@@ -19,6 +19,9 @@ import cv2
 import numpy as np
 import trimesh
 
+from limbscan.inputs import CameraIntrinsics
+from limbscan.markers.dictionary import square_points
+from limbscan.records import MarkerMapRecord, MarkerPose, TagObservation, TagPose
 from limbscan.scanfolder import ScanFolder, frame_name
 from limbscan.synth.cameras import look_at
 
@@ -161,10 +164,10 @@ def marker_corners(n_tags: int = 16, ring_mm: float = 115.0, size_mm: float = 20
 
 
 def observe_corners(R: np.ndarray, t: np.ndarray, corners: dict[int, np.ndarray],
-                    rng: np.random.Generator, noise_px: float = 0.1) -> dict[str, object]:
-    """The tags a camera at (R, t) sees whole, as observations.json entries."""
+                    rng: np.random.Generator, noise_px: float = 0.1) -> dict[int, TagObservation]:
+    """The tags a camera at (R, t) sees whole, as stage C's observations."""
     K = np.array([[FX, 0.0, CX], [0.0, FY, CY], [0.0, 0.0, 1.0]])
-    out: dict[str, object] = {}
+    out: dict[int, TagObservation] = {}
     for i, X in corners.items():
         xc = X @ R.T + t
         if np.any(xc[:, 2] <= 0):
@@ -172,8 +175,7 @@ def observe_corners(R: np.ndarray, t: np.ndarray, corners: dict[int, np.ndarray]
         uv = xc @ K.T
         uv = uv[:, :2] / uv[:, 2:]
         if np.all((uv >= 0) & (uv <= [WIDTH - 1, HEIGHT - 1])):
-            out[str(i)] = {"corners_px": (uv + rng.normal(0.0, noise_px, uv.shape)).tolist(),
-                           "sigma_px": noise_px}
+            out[i] = TagObservation(uv + rng.normal(0.0, noise_px, uv.shape), noise_px)
     return out
 
 
@@ -194,12 +196,11 @@ def write_scan(root: Path, cameras: list[tuple[np.ndarray, np.ndarray]], scene: 
     scan.masks_dir.mkdir(parents=True, exist_ok=True)
     scan.marker_cameras.parent.mkdir(parents=True, exist_ok=True)
     rng = np.random.default_rng(noise_seed)
-    frames = {}
-    observed = {}
+    frames: dict[str, MarkerPose] = {}
+    observed: dict[str, dict[int, TagObservation]] = {}
     truth = []
     tags = marker_corners()
-    tag_map = {str(i): {"corners_mm": (X + np.column_stack([rng.normal(0.0, 0.02, (4, 2)),
-                                                           np.zeros(4)])).tolist()}
+    tag_map = {i: _tag_pose(X + np.column_stack([rng.normal(0.0, 0.02, (4, 2)), np.zeros(4)]))
                for i, X in tags.items()}
     poses = marker_poses if marker_poses is not None else cameras
     for i, ((R, t), (Rm, tm)) in enumerate(zip(cameras, poses, strict=True)):
@@ -210,17 +211,24 @@ def write_scan(root: Path, cameras: list[tuple[np.ndarray, np.ndarray]], scene: 
             msk[:] = 0
         cv2.imwrite(str(scan.mask_path(name)), msk)
         Rn, tn = perturb(Rm, tm, rng)
-        frames[name] = {"R": Rn.tolist(), "t": tn.tolist(), "n_tags": 8, "rms_px": 0.3}
+        frames[name] = MarkerPose(Rn, tn, n_tags=8, rms_px=0.3)
         seen = observe_corners(R, t, tags, rng)
         if seen:
             observed[name] = seen
         truth.append({"index": i * 10, "R": R.tolist(), "t": t.tolist()})
-    scan.frames_camera.write_text(json.dumps({"model": "PINHOLE", "width": WIDTH,
-                                              "height": HEIGHT, "fx": FX, "fy": FY,
-                                              "cx": CX, "cy": CY}))
-    scan.marker_cameras.write_text(json.dumps({"frames": frames}))
-    scan.marker_map.write_text(json.dumps({"size_mm": 20.0, "markers": tag_map}))
-    scan.marker_observations.write_text(json.dumps({"frames": observed}))
+    scan.save_frames_camera(CameraIntrinsics("PINHOLE", WIDTH, HEIGHT, FX, FY, CX, CY))
+    scan.save_marker_poses(frames)
+    scan.save_marker_map(MarkerMapRecord(20.0, tag_map))
+    scan.save_marker_observations(observed)
     (root / "truth.json").write_text(json.dumps({"frames": truth}))
     return inp, scan
 
+
+def _tag_pose(corners: np.ndarray) -> TagPose:
+    """A tag's pose (tag frame -> world) from its four world corners (a rigid fit)."""
+    from scipy.spatial.transform import Rotation
+
+    local = square_points(20.0)
+    rot, _ = Rotation.align_vectors(corners - corners.mean(axis=0), local - local.mean(axis=0))
+    R = rot.as_matrix()
+    return TagPose(corners, R, corners.mean(axis=0) - R @ local.mean(axis=0))
