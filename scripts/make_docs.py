@@ -70,6 +70,18 @@ SOURCES: dict[str, dict[str, str]] = {
                  "Accuracy agrees within COLMAP's thread-order spread (the largest change: "
                  "tt-cylindrical's Hausdorff 1.51 -> 1.77 mm).",
     },
+    "kill_resume.json": {
+        "title": "Kill -9 in every stage, then resume (`ci`, tt-conical)",
+        "render": "kill",
+        "doc": "docs/design.md",
+        "command": ".venv/bin/python scripts/bench_kill_resume.py --cache bench/cache --out bench",
+        "about": "An uninterrupted run gives the reference; then three runs are killed with "
+                 "SIGKILL at seeded random moments inside each of the seven stages, each "
+                 "followed by a check that every published stage folder carries a done.json "
+                 "whose output manifest verifies; a last run resumes to the end. The "
+                 "difference is COLMAP's thread-order spread (see results.json against "
+                 "results_before_redesign.json).",
+    },
     "results_video.json": {
         "title": "End to end, `video` preset",
         "render": "pipeline",
@@ -512,7 +524,17 @@ def render_generic(data: Any) -> list[str]:
     return ["(no table: unrecognised structure)"]
 
 
+def render_kill(data: dict[str, Any]) -> list[str]:
+    """The uninterrupted run, the run resumed after the kills, and their difference."""
+    rows = [[name, *(num(data[name].get(k), 4) for k in data["reference"])]
+            for name in ("reference", "resumed", "difference")]
+    kills = (f"{data['killed']} kills ({len(data['kills'])} tried, 3 per stage); published stage "
+             f"folders with damaged outputs after a kill: {data['damaged_published']}.")
+    return [*table(["run", *data["reference"]], rows), "", kills]
+
+
 RENDER: dict[str, Callable[[Any], list[str]]] = {
+    "kill": render_kill,
     "pipeline": render_pipeline, "rerun": render_rerun, "dense": render_dense,
     "markers": render_markers, "conditions": render_conditions, "measure": render_measure,
     "compare": render_compare, "frames_masks": render_frames_masks, "iou": render_iou,
