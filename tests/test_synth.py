@@ -14,6 +14,7 @@ import trimesh
 
 from limbscan import cli
 from limbscan.inputs import InputFolder, inspect_folder
+from limbscan.markers.dictionary import get_dictionary
 from limbscan.synth import cameras as cm
 from limbscan.synth import markers_base as mb
 from limbscan.synth import synthesize
@@ -35,7 +36,7 @@ def _detector() -> cv2.aruco.ArucoDetector:
     params = cv2.aruco.DetectorParameters()
     params.cornerRefinementMethod = cv2.aruco.CORNER_REFINE_SUBPIX
     params.cornerRefinementWinSize = 3
-    return cv2.aruco.ArucoDetector(mb.aruco_dictionary("DICT_4X4_50"), params)
+    return cv2.aruco.ArucoDetector(get_dictionary("DICT_4X4_50"), params)
 
 
 # --- phantoms ---------------------------------------------------------------------------------

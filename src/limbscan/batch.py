@@ -20,7 +20,7 @@ from typing import Any
 
 from limbscan.errors import InputError, LimbscanError
 from limbscan.fileio import atomic_path
-from limbscan.inputs import InputFolder
+from limbscan.inputs import InputFolder, ScanInfo
 
 log = logging.getLogger(__name__)
 
@@ -135,10 +135,7 @@ def process_scan(job: ScanJob) -> ScanResult:
     try:
         run = run_scan(folder, job.work, job.preset, job.config_file, from_=job.from_stage,
                        to=job.to_stage, force=job.force)
-        info = run.scan_input.info
-        result.limb_model = info.limb_model or info.subject
-        result.modality = info.modality or run.scan_input.kind
-        result.repeat = info.repeat
+        _describe(result, run.scan_input.info, run.scan_input.kind)
         result.stages = {o.name: o.status for o in run.outcomes}
         result.status = "up to date" if run.up_to_date else "ok"
         scan = run.folder
@@ -160,15 +157,19 @@ def process_scan(job: ScanJob) -> ScanResult:
     return result
 
 
+def _describe(result: ScanResult, info: ScanInfo, kind: str = "") -> None:
+    """The study columns of a scan's row, from its scan.yaml."""
+    result.limb_model = info.limb_model or info.subject
+    result.modality = info.modality or kind
+    result.repeat = info.repeat
+
+
 def _describe_failed(result: ScanResult, folder: Path) -> None:
     """A failed scan's row keeps its study columns where its scan.yaml can be read."""
     try:
-        info = InputFolder(folder).load_scan_info()
+        _describe(result, InputFolder(folder).load_scan_info())
     except LimbscanError:
         return
-    result.limb_model = info.limb_model or info.subject
-    result.modality = info.modality
-    result.repeat = info.repeat
 
 
 def _pool_init() -> None:

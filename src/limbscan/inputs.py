@@ -184,14 +184,25 @@ def load_scan_info(path: Path | None) -> ScanInfo:
     return info
 
 
-def check_dictionary(name: str, source: str) -> None:
-    """``markers.dictionary`` must name one of OpenCV's predefined ArUco dictionaries."""
+def dictionary_names() -> list[str]:
+    """Names of OpenCV's predefined ArUco/AprilTag dictionaries."""
     import cv2
 
-    if not (name.startswith("DICT_") and isinstance(getattr(cv2.aruco, name, None), int)):
-        known = sorted(n for n in dir(cv2.aruco) if n.startswith("DICT_"))
-        raise ConfigError(f"{source}: 'markers.dictionary' {name[:60]!r} is not an ArUco "
-                          "dictionary", f"use one of OpenCV's names, e.g. {', '.join(known[:4])}")
+    return sorted(n for n in dir(cv2.aruco) if n.startswith("DICT_") and
+                  isinstance(getattr(cv2.aruco, n), int))
+
+
+def check_dictionary(name: str, source: str = "") -> int:
+    """The OpenCV code of the predefined ArUco dictionary ``name`` (``markers.dictionary``);
+    any other name is a ConfigError naming ``source``."""
+    import cv2
+
+    code = getattr(cv2.aruco, name, None) if name.startswith("DICT_") else None
+    if not isinstance(code, int):
+        where = f"{source}: 'markers.dictionary' " if source else ""
+        raise ConfigError(f"{where}{name[:60]!r} is not an ArUco dictionary",
+                          f"use one of OpenCV's names, e.g. {', '.join(dictionary_names()[:4])}")
+    return code
 
 
 MAX_IMAGE_SIDE = 16384

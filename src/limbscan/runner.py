@@ -255,10 +255,7 @@ def _run_stages(scan: ScanFolder, config: PipelineConfig, scan_input: ScanInput,
                                          f"run it first (e.g. --from {stage.name})")
                     raise StageError(stage.name, f"is not up to date ({why})",
                                      f"run it again first (--from {stage.name})")
-                # nothing selected depends on it: the stages after it are stale too
-                for later in stages[i + 1:]:
-                    states[later.name] = "stale" if read_done(scan, later.name) else "missing"
-                return
+                return  # nothing selected depends on it; run_pipeline marks the rest
             states[stage.name] = "current"
             assert done is not None
             chain = chain_digest(done)
@@ -296,13 +293,10 @@ def _run_stage(scan: ScanFolder, config: PipelineConfig, scan_input: ScanInput, 
                 "outputs": manifest,
             }
             write_json(out / "done.json", done)
-    except LimbscanError as exc:
+    except (LimbscanError, OSError) as exc:
+        error = exc.one_line() if isinstance(exc, LimbscanError) else str(exc)
         outcomes.append(StageOutcome(stage.name, "failed", time.perf_counter() - start,
-                                     error=exc.one_line()))
-        raise
-    except OSError as exc:
-        outcomes.append(StageOutcome(stage.name, "failed", time.perf_counter() - start,
-                                     error=str(exc)))
+                                     error=error))
         raise
     elapsed = time.perf_counter() - start
     outcomes.append(StageOutcome(stage.name, "ran", elapsed, mem.peak_mb, summary))

@@ -40,7 +40,16 @@ import numpy as np
 
 from limbscan.config import from_dict
 from limbscan.errors import ConfigError, InputError, StageError
-from limbscan.fileio import read_json, replace_dir, write_bytes, write_image, write_json, write_text
+from limbscan.fileio import (
+    atomic_path,
+    read_json,
+    read_json_dict,
+    replace_dir,
+    write_bytes,
+    write_image,
+    write_json,
+    write_text,
+)
 from limbscan.inputs import CameraIntrinsics, InputFolder
 from limbscan.records import MarkerMapRecord, MarkerObservations, MarkerPose, TagPose
 
@@ -59,8 +68,11 @@ STAGE_FOLDERS: dict[str, str] = {
 }
 
 
-RESULT_FILES = ("limb.ply", "limb.stl", "limb.obj", "limb_roi.ply", "limb_roi.stl",
-                "measurements.json", "measurements.csv")
+RESULT_MESHES = ("limb.ply", "limb.stl", "limb.obj")
+"""The smoothed limb in the axial frame, as ``result/`` publishes it."""
+RESULT_ROI_MESHES = ("limb_roi.ply", "limb_roi.stl")
+"""The watertight ROI, capped at the cut."""
+RESULT_FILES = (*RESULT_MESHES, *RESULT_ROI_MESHES, "measurements.json", "measurements.csv")
 """What ``result/`` publishes from the measure stage's folder."""
 
 
@@ -129,7 +141,7 @@ class ScanFolder:
 
     def load_report(self, stage: str) -> dict[str, Any] | None:
         """A finished stage's report (None when the stage has not run or it is unreadable)."""
-        return _read_dict(self.report_file(stage))
+        return read_json_dict(self.report_file(stage))
 
     # ------------------------------------------------------------------ stages
     def final_stage_dir(self, stage: str) -> Path:
@@ -397,8 +409,6 @@ class ScanFolder:
     def save_dense_points(self, points: np.ndarray, colors: np.ndarray | None = None) -> None:
         import trimesh
 
-        from limbscan.fileio import atomic_path
-
         with atomic_path(self.dense_points) as tmp:
             trimesh.PointCloud(points, colors=colors).export(str(tmp), file_type="ply")
 
@@ -459,7 +469,7 @@ class ScanFolder:
 
     def load_measurements(self) -> dict[str, Any] | None:
         """The published ``result/measurements.json`` (None before the measure stage ran)."""
-        return _read_dict(self.result_file("measurements.json"))
+        return read_json_dict(self.result_file("measurements.json"))
 
     @property
     def measure_report(self) -> Path:
@@ -501,7 +511,7 @@ class ScanFolder:
         if not path.is_file():
             raise StageError(stage, f"its output {path} is missing",
                              f"rerun the {stage} stage (--from {stage})")
-        data = _read_dict(path)
+        data = read_json_dict(path)
         if data is None:
             raise _damaged(stage, path, ValueError("not a JSON object"))
         return data
@@ -524,12 +534,6 @@ def _link_or_copy(src: Path, dst: Path) -> None:
         os.link(src, dst)
     except OSError:
         shutil.copy2(src, dst)
-
-
-def _read_dict(path: Path) -> dict[str, Any] | None:
-    from limbscan.fileio import read_json_dict
-
-    return read_json_dict(path)
 
 
 def _damaged(stage: str, path: Path, exc: Exception) -> StageError:

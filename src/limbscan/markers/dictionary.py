@@ -5,22 +5,12 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-from limbscan.errors import ConfigError
-
-
-def dictionary_names() -> list[str]:
-    """Names of OpenCV's predefined ArUco/AprilTag dictionaries."""
-    return sorted(n for n in dir(cv2.aruco) if n.startswith("DICT_") and
-                  isinstance(getattr(cv2.aruco, n), int))
+from limbscan.inputs import check_dictionary
 
 
 def get_dictionary(name: str) -> cv2.aruco.Dictionary:
     """The predefined dictionary called ``name`` (e.g. ``DICT_4X4_50``)."""
-    value = getattr(cv2.aruco, name, None) if name.startswith("DICT_") else None
-    if not isinstance(value, int):
-        raise ConfigError(f"unknown ArUco dictionary '{name}'",
-                          f"use one of OpenCV's predefined names, e.g. {', '.join(dictionary_names()[:6])}")
-    return cv2.aruco.getPredefinedDictionary(value)
+    return cv2.aruco.getPredefinedDictionary(check_dictionary(name))
 
 
 def dictionary_size(dictionary: cv2.aruco.Dictionary) -> int:

@@ -12,9 +12,6 @@ from limbscan.inputs import RoiSpec, ScanInput
 from limbscan.measure.figures import Measurements
 from limbscan.measure.roi import RoiCut
 
-RESULT_MESHES = ("limb.ply", "limb.stl", "limb.obj")
-RESULT_ROI_MESHES = ("limb_roi.ply", "limb_roi.stl")
-
 
 def measurements_document(m: Measurements, scan_input: ScanInput | None, source: str
                           ) -> dict[str, Any]:

@@ -21,14 +21,12 @@ from limbscan.inputs import ScanInput
 from limbscan.measure.figures import measure_cut
 from limbscan.measure.plot import plot_measurements
 from limbscan.measure.results import (
-    RESULT_MESHES,
-    RESULT_ROI_MESHES,
     axial_mesh,
     measure_report,
     measurements_document,
 )
 from limbscan.measure.roi import cut_roi_axial
-from limbscan.scanfolder import ScanFolder
+from limbscan.scanfolder import RESULT_FILES, RESULT_MESHES, RESULT_ROI_MESHES, ScanFolder
 
 log = logging.getLogger(__name__)
 
@@ -57,8 +55,7 @@ def measure(scan: ScanFolder, config: PipelineConfig, scan_input: ScanInput) -> 
         scan.save_result_mesh(name, limb_ax)
     for name in RESULT_ROI_MESHES:
         scan.save_result_mesh(name, cut.mesh)
-    results = [str(scan.result_file(n)) for n in
-               (*RESULT_MESHES, *RESULT_ROI_MESHES, "measurements.json", "measurements.csv")]
+    results = [str(scan.result_file(n)) for n in RESULT_FILES]
     scan.save_report("measure", measure_report(str(src), cfg, roi, scan_input.info.limb,
                                                    mesh, cut, seconds, results, doc))
     log.info("ROI %.1f mm: volume %.2f mL, surface %.1f cm^2, perimeters %.1f..%.1f mm",

@@ -13,6 +13,7 @@ import cv2
 import numpy as np
 
 from limbscan.errors import InputError
+from limbscan.markers.dictionary import get_dictionary
 
 PLATE_HALF_MM = 225.0
 """Half the side of the square plate."""
@@ -51,17 +52,9 @@ class MarkerLayout:
                 "markers": {str(k): v.tolist() for k, v in self.corners().items()}}
 
 
-def aruco_dictionary(name: str) -> cv2.aruco.Dictionary:
-    code = getattr(cv2.aruco, name, None) if name.startswith("DICT_") else None
-    if not isinstance(code, int):
-        raise InputError(f"unknown ArUco dictionary '{name}'",
-                         "use an OpenCV predefined name such as DICT_4X4_50")
-    return cv2.aruco.getPredefinedDictionary(code)
-
-
 def layout(dictionary: str = "DICT_4X4_50", size_mm: float = 20.0, count: int = 32) -> MarkerLayout:
     """Two concentric rings of ``count / 2`` markers, interleaved; id 0 on +x."""
-    d = aruco_dictionary(dictionary)
+    d = get_dictionary(dictionary)
     n_ids = int(d.bytesList.shape[0])
     if n_ids < count:
         raise InputError(f"dictionary {dictionary} has only {n_ids} markers, {count} are needed",
@@ -84,7 +77,7 @@ def quiet_zone_mm(size_mm: float, bits: int) -> float:
 
 def marker_image(layout_: MarkerLayout, marker_id: int, cell_px: int = 48) -> tuple[np.ndarray, float]:
     """The printed marker with a one-module white quiet zone, and its side in mm."""
-    d = aruco_dictionary(layout_.dictionary)
+    d = get_dictionary(layout_.dictionary)
     bits = int(d.markerSize)
     img = cv2.aruco.generateImageMarker(d, marker_id, (bits + 2) * cell_px, borderBits=1)
     img = cv2.copyMakeBorder(img, cell_px, cell_px, cell_px, cell_px, cv2.BORDER_CONSTANT, value=255)
