@@ -1,11 +1,14 @@
 """Camera calibration from views of a ChArUco board (preferred) or a checkerboard.
 
 Views come from a folder of images or from a video (frames sampled evenly). The
-board is detected with sub-pixel corners; views that are blurred (Laplacian
-variance far below the median of the detected views) or that show too little of
-the board are rejected; ``cv2.calibrateCameraExtended`` estimates the intrinsics;
-views whose error stands out are dropped and the calibration redone once. The
-result is written as the ``camera.yaml`` the pipeline reads.
+board is detected with sub-pixel corners. A view may show any part of the board
+(real boards often fill more than the frame): it is used when it holds at least
+``min_corners`` identified corners spread over two dimensions of the board. Views
+that are blurred (Laplacian variance far below the median of the detected views)
+are rejected; ``cv2.calibrateCameraExtended`` estimates the intrinsics; views whose
+error stands out are dropped and the calibration redone once. Every rejected view is
+listed with its reason. The result is written as the ``camera.yaml`` the pipeline
+reads.
 """
 
 from __future__ import annotations
@@ -49,6 +52,12 @@ class BoardSpec:
     def charuco(self) -> CharucoSpec:
         return CharucoSpec(self.squares_x, self.squares_y, self.square_mm, self.marker_mm, self.dictionary)
 
+    def describe(self) -> str:
+        if self.kind == "charuco":
+            return self.charuco().describe()
+        return (f"--board checkerboard --squares {self.squares_x}x{self.squares_y} "
+                f"--square-mm {self.square_mm:g}")
+
 
 @dataclass
 class CalibrationResult:
@@ -59,6 +68,8 @@ class CalibrationResult:
     coverage: float
     """Fraction of the cells of a 4x4 grid over the image that hold detected corners."""
     warnings: list[str] = field(default_factory=list)
+    corners_per_view: dict[str, int] = field(default_factory=dict)
+    """Identified board corners of every view used."""
 
 
 class BoardDetector:
@@ -78,7 +89,7 @@ class BoardDetector:
         """Object points (n, 3) and sub-pixel image points (n, 2) of one view, or None."""
         if self.spec.kind == "charuco":
             ch_corners, ch_ids, _, _ = self.detector.detectBoard(gray)
-            if ch_ids is None or len(ch_ids) < 6:
+            if ch_ids is None or len(ch_ids) < 4:
                 return None
             obj, img = self.board.matchImagePoints(list(ch_corners), ch_ids)
             return np.asarray(obj, np.float32).reshape(-1, 3), np.asarray(img, np.float32).reshape(-1, 2)
@@ -143,10 +154,21 @@ def coverage(points: list[np.ndarray], width: int, height: int, cells: int = 4) 
     return float(hit.mean()), [n for (r, c), n in names.items() if not hit[r, c]]
 
 
+def board_span(obj: np.ndarray) -> float:
+    """The smaller extent (mm) of a view's corners on the board: 0 when they lie on one
+    line, which fixes no homography."""
+    xy = obj[:, :2] - obj[:, :2].mean(axis=0)
+    return float(2.0 * np.linalg.svd(xy, compute_uv=False)[-1] / np.sqrt(len(xy))) if len(xy) > 1 else 0.0
+
+
 def calibrate(source: Path, spec: BoardSpec, model: Literal["OPENCV", "PINHOLE"] = "OPENCV",
               fix_k3: bool = True, min_views: int = 10, max_views: int = 60,
-              min_corner_fraction: float = 0.3, blur_ratio: float = 0.3) -> CalibrationResult:
-    """Calibrate a camera from the board views in ``source`` (folder or video)."""
+              min_corners: int = 12, blur_ratio: float = 0.3) -> CalibrationResult:
+    """Calibrate a camera from the board views in ``source`` (folder or video).
+
+    ``min_corners``: a view needs at least this many identified corners (any part of
+    the board; 12 fix the eight parameters of its homography with margin against
+    corner noise), spanning at least one square in both directions."""
     detector = BoardDetector(spec)
     found: list[tuple[str, np.ndarray, np.ndarray, float]] = []
     rejected: dict[str, str] = {}
@@ -162,8 +184,11 @@ def calibrate(source: Path, spec: BoardSpec, model: Literal["OPENCV", "PINHOLE"]
             rejected[name] = "board not found"
             continue
         obj, img = det
-        if len(obj) < min_corner_fraction * spec.n_corners:
-            rejected[name] = f"only {len(obj)}/{spec.n_corners} corners (board poorly covered)"
+        if len(obj) < min_corners:
+            rejected[name] = f"only {len(obj)} corners identified (need {min_corners})"
+            continue
+        if board_span(obj) < spec.square_mm:
+            rejected[name] = f"its {len(obj)} corners lie along one line of the board"
             continue
         found.append((name, obj, img, _sharpness(gray, img)))
     if size is None:
@@ -178,11 +203,7 @@ def calibrate(source: Path, spec: BoardSpec, model: Literal["OPENCV", "PINHOLE"]
         keep = np.linspace(0, len(found) - 1, max_views).round().astype(int)
         found = [found[k] for k in sorted(set(keep.tolist()))]
     if len(found) < min_views:
-        raise StageError("calibrate", f"the board was usable in only {len(found)} views of {source} "
-                                      f"(need {min_views})",
-                         "check --board/--squares/--dictionary "
-                         f"({spec.kind} {spec.squares_x}x{spec.squares_y}) and film the whole board "
-                         "sharply from many angles")
+        raise _too_few_views(found, rejected, source, spec, min_views, min_corners)
     flags = 0
     if model == "PINHOLE":
         flags |= cv2.CALIB_FIX_K1 | cv2.CALIB_FIX_K2 | cv2.CALIB_FIX_K3 | cv2.CALIB_ZERO_TANGENT_DIST
@@ -223,7 +244,28 @@ def calibrate(source: Path, spec: BoardSpec, model: Literal["OPENCV", "PINHOLE"]
     for w in warnings:
         log.warning("%s", w)
     return CalibrationResult(cam, rms, {v[0]: float(e) for v, e in zip(found, per_view, strict=True)},
-                             rejected, cov, warnings)
+                             rejected, cov, warnings, {v[0]: len(v[1]) for v in found})
+
+
+def _too_few_views(found: list[Any], rejected: dict[str, str], source: Path, spec: BoardSpec,
+                   min_views: int, min_corners: int) -> StageError:
+    """The error for too few usable views, naming what the views lacked."""
+    reasons = {"no board": sum(r == "board not found" for r in rejected.values()),
+               "too few corners": sum(r.startswith("only ") for r in rejected.values()),
+               "corners on one line": sum("one line" in r for r in rejected.values()),
+               "blurred": sum(r.startswith("blurred") for r in rejected.values())}
+    counts = ", ".join(f"{n} {what}" for what, n in reasons.items() if n)
+    total = len(found) + len(rejected)
+    if reasons["no board"] == max(reasons.values()):
+        hint = (f"check --board/--squares/--dictionary/--square-mm/--marker-mm ({spec.describe()}) "
+                "against the printed board")
+    elif reasons["too few corners"] == max(reasons.values()):
+        hint = (f"film the board from farther away or sharper so that each view shows at least "
+                f"{min_corners} corners, or lower --min-corners")
+    else:
+        hint = "film the board sharply from many angles, holding the camera still"
+    return StageError("calibrate", f"the board was usable in only {len(found)} of {total} views of "
+                                   f"{source} (need {min_views}; {counts or 'no views'})", hint)
 
 
 def write_camera_yaml(path: Path, result: CalibrationResult, spec: BoardSpec, source: Path) -> None:

@@ -34,6 +34,9 @@ def add_parser(sub: argparse._SubParsersAction, common: argparse.ArgumentParser)
                    help="OPENCV estimates k1 k2 p1 p2 (and k3 with --k3); PINHOLE no distortion")
     p.add_argument("--k3", action="store_true", help="also estimate k3 (wide-angle lenses)")
     p.add_argument("--min-views", type=int, default=10, help="fewer usable views is an error")
+    p.add_argument("--min-corners", type=int, default=12,
+                   help="a view needs at least this many identified board corners; any part of the "
+                        "board may show (default 12)")
     p.add_argument("--max-views", type=int, default=60, help="use at most this many views (spread evenly)")
     p.set_defaults(func=main)
 
@@ -41,10 +44,13 @@ def add_parser(sub: argparse._SubParsersAction, common: argparse.ArgumentParser)
 def main(args: argparse.Namespace) -> int:
     from limbscan.calibration import BoardSpec, calibrate, write_camera_yaml
 
+    if args.min_corners < 4:
+        raise InputError(f"--min-corners {args.min_corners}: a view needs at least 4 corners",
+                         "give --min-corners 4 or more (default 12)")
     sx, sy = parse_squares(args.squares)
     spec = BoardSpec(args.board, sx, sy, args.square_mm, args.marker_mm, args.dictionary)
     result = calibrate(args.source, spec, args.model, fix_k3=not args.k3, min_views=args.min_views,
-                       max_views=args.max_views)
+                       max_views=args.max_views, min_corners=args.min_corners)
     write_camera_yaml(args.out, result, spec, args.source)
     cam = result.camera
     print(f"views used: {len(result.per_view_px)}, rejected: {len(result.rejected)}")
