@@ -88,7 +88,7 @@ def markdown_table(first: str, results: dict[str, dict[str, Any]], keys: list[st
     """One row per result (its name in column ``first``), the ``keys`` as columns."""
     lines = [f"| {first} | " + " | ".join(keys) + " |", "|" + "---|" * (len(keys) + 1)]
     for name, r in results.items():
-        lines.append(f"| {name} | " + " | ".join(f"{r[k]:.4g}" if isinstance(r[k], float) else str(r[k])
+        lines.append(f"| {name} | " + " | ".join(f"{r[k]:.4g}" if isinstance(r.get(k), float) else str(r.get(k, "-"))
                                                for k in keys) + " |")
     return "\n".join(lines) + "\n"
 
@@ -171,6 +171,7 @@ def bench_one(folder: Path, every: int, correct_dilation: bool = True, tone: str
         "scale_error_percent": 100 * scale_err,
         "centre_distance_error_percent": 100 * extent_err,
         "frames_rejected": report["frames_rejected"],
+        "observations_dropped": len(report.get("observations_dropped", [])),
         "camera_centre_median_mm": float(np.median(centre)), "camera_centre_max_mm": float(np.max(centre)),
         "rotation_median_deg": float(np.median(rot)), "rotation_max_deg": float(np.max(rot)),
         "reprojection_rms_px": report["overall_rms_px"], "frame_rms_max_px": report["frame_rms_px"]["max"],

@@ -278,8 +278,10 @@ def test_stage_recovers_map_and_cameras(tmp_path: Path) -> None:
 
 def test_stage_maps_tags_that_are_not_coplanar(tmp_path: Path) -> None:
     """Tags lifted by up to 4 mm and tilted by up to 6 degrees (a curled print, tags glued on
-    an uneven base): every tag keeps its own pose, so the map follows them (corners within
-    0.05 mm after a rigid fit) and its planarity report says how far from flat they are."""
+    an uneven base): by default the stage stops, the map is bent; with the planarity check
+    off (``markers.max_planarity_rms_mm: 0``) every tag keeps its own pose, so the map
+    follows them (corners within 0.05 mm after a rigid fit) and its planarity report says
+    how far from flat they are."""
     rng = np.random.default_rng(7)
     centres = ring(RING_IDS)
     tag_poses = {}
@@ -307,7 +309,10 @@ def test_stage_maps_tags_that_are_not_coplanar(tmp_path: Path) -> None:
         img = cv2.GaussianBlur(img, (0, 0), 0.5) + noise.normal(0, 1.0, img.shape)
         images.append(np.clip(img, 0, 255).astype(np.uint8))
     scan, scan_input = make_scan(tmp_path, images)
-    run_markers(scan, scan_input)
+    with pytest.raises(StageError, match=r"marker map is bent: its corners lie 1\.\d\d mm RMS off"):
+        run_markers(scan, scan_input)
+    assert not scan.marker_map.exists()
+    run_markers(scan, scan_input, max_planarity_rms_mm=0.0)
     mp = read_json(scan.marker_map)["markers"]
     ids = sorted(int(i) for i in mp)
     est = np.concatenate([np.array(mp[str(i)]["corners_mm"]) for i in ids])
@@ -357,9 +362,10 @@ def test_other_dictionary_and_size_from_scan_yaml(tmp_path: Path) -> None:
 def test_blurred_scan_warns_that_its_scale_is_uncertain(tmp_path: Path,
                                                         caplog: pytest.LogCaptureFixture) -> None:
     """Markers of ~7 px cells under a 2.5 px lens blur (in linear light, then sRGB): the
-    dilation cannot be measured reliably, the freely re-triangulated sides spread by ~0.7 %
-    and some frames fit the map worse than 1 px; the stage says so (log and report). The
-    same views unblurred give no warning."""
+    dilation cannot be measured reliably, the map comes out bent (corners ~3 mm off their
+    plane) and the stage stops, saying to refocus. With the planarity check off, the freely
+    re-triangulated sides spread by ~0.7 % and some frames fit the map worse than 1 px; the
+    stage says so (log and report). The same views unblurred give no warning."""
     from limbscan import srgb
 
     centres = ring(RING_IDS)
@@ -369,7 +375,12 @@ def test_blurred_scan_warns_that_its_scale_is_uncertain(tmp_path: Path,
                                       for i in sharp])):
         scan, scan_input = make_scan(tmp_path / name, images)
         caplog.clear()
-        run_markers(scan, scan_input)
+        if name == "blurred":
+            with pytest.raises(StageError, match="marker map is bent") as e:
+                run_markers(scan, scan_input)
+            assert "refocus on the base" in e.value.one_line()
+            caplog.clear()
+        run_markers(scan, scan_input, max_planarity_rms_mm=0.0 if name == "blurred" else 0.1)
         report = read_json(scan.markers_report)
         spread = report["scale_consistency"]["relative_spread_percent"]
         if name == "sharp":

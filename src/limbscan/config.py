@@ -169,7 +169,8 @@ class MarkersConfig(Checked):
         "max_frame_rms_px": (0.01, 1000), "max_observation_rms_px": (0.01, 1000),
         "min_marker_px": (1, 10000), "min_tag_frames": (1, 100000),
         "warn_side_spread_percent": (0, 100), "warn_frame_rms_px": (0, 1000),
-        "unmeasured_dilation_sigma_factor": (1, 1e6)}
+        "unmeasured_dilation_sigma_factor": (1, 1e6), "outlier_noise_factor": (1, 1000),
+        "max_planarity_rms_mm": (0, 1000)}
 
     min_frames: int = 5
     """Markers must be seen in at least this many frames."""
@@ -182,7 +183,21 @@ class MarkersConfig(Checked):
     max_frame_rms_px: float = 3.0
     """Frames whose corner reprojection RMS exceeds this after optimisation are dropped."""
     max_observation_rms_px: float = 2.0
-    """A single marker observation above this RMS (px) is a misdetection and is dropped."""
+    """The floor (px) of the misdetection limit: no observation fitting the map better
+    than this is dropped."""
+    outlier_noise_factor: float = 5.0
+    """A marker observation whose reprojection RMS exceeds this many times the RMS expected
+    of it (the map's median observation RMS, scaled by its corners' standard error: small
+    or blurred markers are noisier) is a misdetection: it is dropped, logged and listed in
+    ``report.json`` with its reason (and taken back if it fits the final map). The same
+    factor of the median scales ``max_frame_rms_px``."""
+    max_planarity_rms_mm: float = 0.1
+    """The printed markers lie on one flat base: a map whose tag corners lie further than
+    this (RMS, mm) from their plane is bent (intrinsics or distortion that do not fit the
+    camera, or a solve that settled in a wrong minimum) and its scale cannot be trusted
+    (1.1 mm RMS came with 1.3 % of scale on real photographs). It is solved again from
+    other start images; if it stays bent the stage stops with an error. 0: no check
+    (markers that are not on one flat surface)."""
     marker_ids: tuple[int, ...] = ()
     """Ids printed on the base (empty: any id of the dictionary); other ids are rejected."""
     min_marker_px: float = 8.0
@@ -407,12 +422,20 @@ class SmoothConfig(Checked):
 class MeasureConfig(Checked):
     """Stage measure: ROI, volume, perimeters."""
 
-    RANGES: ClassVar[Ranges] = {"n_slices": (1, 1000)}
+    RANGES: ClassVar[Ranges] = {"n_slices": (1, 1000), "level_step_mm": (5, 500),
+                                "aop_slice_mm": (0.5, 100), "aop_spokes": (8, 3600)}
 
     n_slices: int = 10
     """Axial slices at the centres of equal intervals of the ROI."""
     axis: Literal["base-normal", "principal"] = "base-normal"
     """Limb axis: the marker-plane normal, or the principal axis of the mesh."""
+    level_step_mm: float = 50.0
+    """Without ``roi.levels`` in scan.yaml: levels at the ROI's proximal reference and
+    every this many mm distal of it (a transtibial measuring form's 5 cm steps)."""
+    aop_slice_mm: float = 5.0
+    """Slice spacing of ``result/limb.aop`` (mm, from the distal end)."""
+    aop_spokes: int = 72
+    """Spokes (radii) per slice of ``result/limb.aop`` (72: every 5 degrees)."""
 
 
 @dataclass(frozen=True)

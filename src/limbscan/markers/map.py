@@ -132,17 +132,25 @@ def _add_tag(tag_id: int, corners: Corners, T_cam_map: np.ndarray, m: MarkerMap,
     m.tags[tag_id] = choice
 
 
+def seed_images(observations: Mapping[str, FrameObservations]) -> list[str]:
+    """Images to start a map from, best first: most tags seen, then by name."""
+    names = sorted(n for n, t in observations.items() if t)
+    return sorted(names, key=lambda n: -len(observations[n]))
+
+
 def build_map(observations: Mapping[str, FrameObservations], K: np.ndarray, size_mm: float,
-              ) -> MarkerMap:
-    """Incremental initial map: start from the image seeing most tags, then keep adding
-    the image that sees most tags already in the map (registering it by multi-tag PnP
-    and placing the new tags it sees). Images that cannot be registered are left out.
+              seed: str | None = None) -> MarkerMap:
+    """Incremental initial map: start from ``seed`` (default: the image seeing most tags),
+    then keep adding the image that sees most tags already in the map (registering it by
+    multi-tag PnP and placing the new tags it sees). Images that cannot be registered
+    are left out.
     """
     frames = {n: t for n, t in observations.items() if t}
     m = MarkerMap(size_mm, {}, {})
     if not frames:
         return m
-    seed = max(frames, key=lambda n: (len(frames[n]), -sorted(frames).index(n)))
+    if seed is None or seed not in frames:
+        seed = seed_images(frames)[0]
     seen = frames[seed]
     # reference tag: the least ambiguous one (largest ratio between its two IPPE errors)
     def ambiguity(i: int) -> float:

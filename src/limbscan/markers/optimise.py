@@ -24,6 +24,15 @@ class Residuals:
     """Reprojection residuals (px) per (image, tag) observation, after optimisation."""
 
     per_observation: dict[tuple[str, int], np.ndarray]
+    cost: float = 0.0
+    """The optimiser's final cost (weighted, robust)."""
+    evaluations: int = 0
+
+    def noise_px(self) -> float:
+        """The corner noise floor: the median observation RMS (px), robust to misdetections."""
+        if not self.per_observation:
+            return 0.0
+        return float(np.median([rms(r) for r in self.per_observation.values()]))
 
     def frame_rms(self, name: str) -> float:
         r = [v for (n, _), v in self.per_observation.items() if n == name]
@@ -126,7 +135,34 @@ def optimise_map(m: MarkerMap, observations: Mapping[str, FrameObservations], K:
                     {ref: T_ref.copy(), **{i: pose_matrix(Rt[k], tt[k]) for i, k in tag_index.items()}},
                     {n: pose_matrix(Rc[k], tc[k]) for n, k in cam_index.items()})
     r = residuals(result.x, weighted=False).reshape(len(obs), 4, 2)
-    return new, Residuals({(n, i): r[k] for k, (n, i, _) in enumerate(obs)})
+    return new, Residuals({(n, i): r[k] for k, (n, i, _) in enumerate(obs)}, float(result.cost),
+                          int(result.nfev))
+
+
+LOSS_SCHEDULE = (8.0, 2.0, 1.0)
+"""Robust-loss scales (multiples of ``loss_scale_px``) of successive optimisations: a wide
+scale first (nearly least squares: every observation pulls, so a poor start cannot settle
+in a bent minimum where many good observations sit in the loss's flat tail), then the
+stage's own scale."""
+
+
+def optimise_converged(m: MarkerMap, observations: Mapping[str, FrameObservations], K: np.ndarray,
+                       loss: str = "huber", loss_scale_px: float = 1.0,
+                       sigmas: Mapping[str, Mapping[int, float]] | None = None,
+                       schedule: Sequence[float] = LOSS_SCHEDULE, max_restarts: int = 4,
+                       ) -> tuple[MarkerMap, Residuals]:
+    """:func:`optimise_map` through the loss ``schedule``, each scale restarted until the
+    cost stops falling (a trust-region solve can stop early on a plateau: a restart
+    with a fresh trust region shows it by falling further)."""
+    res = Residuals({})
+    for factor in schedule if loss != "linear" else (1.0,):
+        previous = np.inf
+        for _ in range(max_restarts):
+            m, res = optimise_map(m, observations, K, loss, factor * loss_scale_px, sigmas=sigmas)
+            if res.cost >= previous * (1 - 1e-4):
+                break
+            previous = res.cost
+    return m, res
 
 
 def free_side_lengths(m: MarkerMap, observations: Mapping[str, FrameObservations], K: np.ndarray,
@@ -201,6 +237,20 @@ def retriangulate_tags(m: MarkerMap, observations: Mapping[str, FrameObservation
     return len(moved)
 
 
+@dataclass(frozen=True)
+class DroppedObservation:
+    """A marker observation left out of the map, with why."""
+
+    frame: str
+    tag: int
+    rms_px: float
+    limit_px: float
+
+    @property
+    def reason(self) -> str:
+        return f"reprojection RMS {self.rms_px:.2f} px > {self.limit_px:.2f} px (misdetection)"
+
+
 @dataclass
 class MapSolution:
     """A marker map in the marker frame with its residuals and what was left out."""
@@ -208,20 +258,56 @@ class MapSolution:
     map: MarkerMap
     residuals: Residuals
     rejected_frames: dict[str, str]
-    dropped_observations: list[tuple[str, int, float]]
+    dropped_observations: list[DroppedObservation]
     dropped_tags: dict[int, str]
+    readmitted: int = 0
+    """Observations dropped during the solve that fit the final map and were taken back."""
+
+
+def observation_limits(res: Residuals, sigmas: Mapping[str, Mapping[int, float]] | None,
+                       floor_px: float, noise_factor: float) -> dict[tuple[str, int], float]:
+    """The misdetection limit (px) of every observation: ``noise_factor`` times the RMS
+    expected of it (the map's noise floor, scaled by the standard error of its corners
+    relative to the median one: small or blurred markers are noisier), never below
+    ``floor_px``."""
+    noise = res.noise_px()
+    keys = list(res.per_observation)
+    s = np.array([(sigmas or {}).get(n, {}).get(i, np.nan) for n, i in keys], float)
+    med = float(np.nanmedian(s)) if np.isfinite(s).any() else np.nan
+    rel = np.where(np.isfinite(s) & (med > 0), s / med, 1.0) if np.isfinite(med) else np.ones(len(keys))
+    return {k: max(floor_px, noise_factor * noise * float(r)) for k, r in zip(keys, rel, strict=True)}
+
+
+def _observation_rms(m: MarkerMap, K: np.ndarray, name: str, tag: int, corners: np.ndarray) -> float:
+    return rms(project(K, m.cameras[name], m.tag_corners(tag)) - corners)
+
+
+def _log_dropped(dropped: Sequence[DroppedObservation], readmitted: int, total: int) -> None:
+    if not dropped and not readmitted:
+        return
+    shown = ", ".join(f"{d.frame} tag {d.tag} ({d.rms_px:.2f} > {d.limit_px:.2f} px)" for d in dropped[:8])
+    more = f" and {len(dropped) - 8} more" if len(dropped) > 8 else ""
+    log.info("marker map: %d of %d observations left out as misdetections (reprojection RMS over "
+             "their limit)%s%s; %d taken back after they fitted the final map",
+             len(dropped), total, f": {shown}" if dropped else "", more, readmitted)
 
 
 def solve_map(observations: Mapping[str, FrameObservations], K: np.ndarray, size_mm: float,
               loss: str = "huber", loss_scale_px: float = 1.0, max_observation_rms_px: float = 2.0,
               max_frame_rms_px: float = 3.0, min_tag_frames: int = 2,
-              sigmas: Mapping[str, Mapping[int, float]] | None = None) -> MapSolution:
+              sigmas: Mapping[str, Mapping[int, float]] | None = None,
+              outlier_noise_factor: float = 5.0, seed: str | None = None) -> MapSolution:
     """Build, optimise and clean a marker map, expressed in the marker frame.
 
-    Tags seen in fewer than ``min_tag_frames`` images are left out; after a first joint
-    optimisation, single observations with a reprojection RMS above
-    ``max_observation_rms_px`` (misdetections) are dropped, then images above
-    ``max_frame_rms_px``; the map is re-optimised after each removal.
+    Tags seen in fewer than ``min_tag_frames`` images are left out. The map is optimised
+    to convergence through a robust-loss schedule (:func:`optimise_converged`); then
+    observations above their limit (:func:`observation_limits`: ``outlier_noise_factor``
+    times the noise expected of them, at least ``max_observation_rms_px``) are dropped a
+    round at a time, the worst first, re-optimising after each round; dropped
+    observations that fit the final map within their limit are taken back; then images
+    above ``max(max_frame_rms_px, outlier_noise_factor x noise)`` are rejected. Every
+    observation left out is logged and listed with its reason. ``seed``: the image the
+    map is started from (default: the one seeing most tags).
     """
     counts: dict[int, int] = {}
     for tags in observations.values():
@@ -231,33 +317,54 @@ def solve_map(observations: Mapping[str, FrameObservations], K: np.ndarray, size
     obs = {n: {i: c for i, c in t.items() if i not in dropped_tags} for n, t in observations.items()}
     rejected: dict[str, str] = {n: "no usable markers" for n, t in obs.items() if not t}
     obs = {n: t for n, t in obs.items() if t}
-    m = build_map(obs, K, size_mm)
+    m = build_map(obs, K, size_mm, seed=seed)
     retriangulate_tags(m, obs, K)
     for n in obs:
         if n not in m.cameras:
             rejected[n] = "could not be registered to the map"
-    m, res = optimise_map(m, obs, K, loss, loss_scale_px, sigmas=sigmas)
-    dropped: list[tuple[str, int, float]] = []
-    bad = [(n, i, rms(r)) for (n, i), r in res.per_observation.items() if rms(r) > max_observation_rms_px]
-    if bad:
-        for n, i, e in bad:
-            dropped.append((n, i, e))
-            del obs[n][i]
+    m, res = optimise_converged(m, obs, K, loss, loss_scale_px, sigmas=sigmas)
+    total = len(res.per_observation)
+    dropped: dict[tuple[str, int], DroppedObservation] = {}
+    removed: dict[tuple[str, int], np.ndarray] = {}
+    for _ in range(5):
+        limits = observation_limits(res, sigmas, max_observation_rms_px, outlier_noise_factor)
+        errors = {k: rms(r) for k, r in res.per_observation.items()}
+        bad = sorted((k for k, e in errors.items() if e > limits[k]), key=lambda k: -errors[k] / limits[k])
+        if not bad:
+            break
+        # the worst half of this round (at least one): a gross misdetection can push the
+        # residuals of good observations of the same image over their limit
+        for k in bad[:max(1, (len(bad) + 1) // 2)]:
+            dropped[k] = DroppedObservation(k[0], k[1], errors[k], limits[k])
+            removed[k] = obs[k[0]].pop(k[1])
         for n in [n for n in m.cameras if not any(i in m.tags for i in obs[n])]:
-            rejected[n] = "all its markers were outliers"
+            rejected[n] = "all its markers were misdetections"
             del m.cameras[n]
-        m, res = optimise_map(m, obs, K, loss, loss_scale_px, sigmas=sigmas)
+        m, res = optimise_converged(m, obs, K, loss, loss_scale_px, sigmas=sigmas, schedule=(1.0,))
+    readmitted = 0
+    if dropped:
+        back = [k for k in dropped if k[0] in m.cameras and k[1] in m.tags
+                and _observation_rms(m, K, k[0], k[1], removed[k]) <= dropped[k].limit_px]
+        for k in back:
+            obs[k[0]][k[1]] = removed.pop(k)
+            del dropped[k]
+        readmitted = len(back)
+        if back:
+            m, res = optimise_converged(m, obs, K, loss, loss_scale_px, sigmas=sigmas, schedule=(1.0,))
+    _log_dropped(list(dropped.values()), readmitted, total)
+    frame_limit = max(max_frame_rms_px, outlier_noise_factor * res.noise_px())
     for _ in range(3):
         worst = {n: res.frame_rms(n) for n in m.cameras}
-        too_high = [n for n, e in worst.items() if e > max_frame_rms_px]
+        too_high = [n for n, e in worst.items() if e > frame_limit]
         if not too_high:
             break
         for n in too_high:
-            rejected[n] = f"reprojection RMS {worst[n]:.2f} px > {max_frame_rms_px} px"
+            rejected[n] = f"reprojection RMS {worst[n]:.2f} px > {frame_limit:.2f} px"
+            log.info("marker map: frame %s left out: %s", n, rejected[n])
             del m.cameras[n]
         if not m.cameras:
             break
-        m, res = optimise_map(m, obs, K, loss, loss_scale_px, sigmas=sigmas)
+        m, res = optimise_converged(m, obs, K, loss, loss_scale_px, sigmas=sigmas, schedule=(1.0,))
     if m.tags and m.cameras:
         m = m.transformed(marker_frame(m))
-    return MapSolution(m, res, rejected, dropped, dropped_tags)
+    return MapSolution(m, res, rejected, list(dropped.values()), dropped_tags, readmitted)

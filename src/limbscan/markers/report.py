@@ -85,8 +85,11 @@ def build_report(m: MarkerMap, sol: MapSolution, frames: list[Path],
         "tags_mapped": sorted(m.tags),
         "tags_dropped": {str(i): r for i, r in sorted(sol.dropped_tags.items())},
         "detections_rejected": detection_rejects,
-        "observations_dropped": [{"frame": n, "tag": i, "rms_px": round(e, 3)}
-                                 for n, i, e in sol.dropped_observations],
+        "observations_dropped": [{"frame": d.frame, "tag": d.tag, "rms_px": round(d.rms_px, 3),
+                                  "limit_px": round(d.limit_px, 3), "reason": d.reason}
+                                 for d in sol.dropped_observations],
+        "observations_readmitted": sol.readmitted,
+        "noise_px": res.noise_px(),
         "overall_rms_px": res.overall_rms(),
         "frame_rms_px": {"median": float(np.median(list(frame_rms.values()))),
                          "max": float(max(frame_rms.values())),

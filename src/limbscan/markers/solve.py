@@ -8,6 +8,7 @@ frames.
 
 from __future__ import annotations
 
+import logging
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -18,8 +19,13 @@ from limbscan.config import MarkersConfig
 from limbscan.errors import StageError
 from limbscan.markers.frames import Detections
 from limbscan.markers.geometry import FrameObservations
-from limbscan.markers.map import MarkerMap, tag_groups
+from limbscan.markers.map import MarkerMap, seed_images, tag_groups
 from limbscan.markers.optimise import MapSolution, free_side_lengths, solve_map
+
+log = logging.getLogger(__name__)
+
+START_IMAGES = 3
+"""Start images a bent map is solved from before the stage gives up."""
 
 STAGE = "markers"
 
@@ -65,9 +71,7 @@ def solve(found: Detections, extra_obs: Mapping[str, FrameObservations], frames:
                      for n, t in sigmas.items()}
     # the extra marker frames only sharpen the map: they join the solve, not the outputs
     solve_obs = {**usable, **{n: t for n, t in extra_obs.items() if len(t) >= cfg.min_tags_per_frame}}
-    sol = solve_map(solve_obs, K, size_mm, cfg.loss, cfg.loss_scale_px,
-                   cfg.max_observation_rms_px, cfg.max_frame_rms_px, cfg.min_tag_frames,
-                   ba_sigmas if cfg.weight_by_precision else None)
+    sol = solve_flat(solve_obs, K, size_mm, cfg, ba_sigmas if cfg.weight_by_precision else None)
     full = sol.map
     m = MarkerMap(full.size_mm, full.tags, {n: T for n, T in full.cameras.items() if n in selected})
     if len(m.cameras) < cfg.min_frames:
@@ -78,3 +82,46 @@ def solve(found: Detections, extra_obs: Mapping[str, FrameObservations], frames:
 
     free_sides = free_side_lengths(full, solve_obs, K)
     return ScanMap(m, sol, usable, free_sides)
+
+
+def planarity_rms_mm(m: MarkerMap) -> float:
+    """RMS distance (mm) of the tags' corners from the markers' plane (z = 0 of the marker
+    frame the solved map is in)."""
+    if not m.tags:
+        return 0.0
+    corners = np.concatenate([m.tag_corners(i) for i in sorted(m.tags)])
+    return float(np.sqrt(np.mean(corners[:, 2] ** 2)))
+
+
+def solve_flat(observations: Mapping[str, FrameObservations], K: np.ndarray, size_mm: float,
+               cfg: MarkersConfig, sigmas: Mapping[str, Mapping[int, float]] | None) -> MapSolution:
+    """:func:`solve_map` of a flat base: a map bent beyond ``cfg.max_planarity_rms_mm`` is
+    solved again from the next start images; the flattest is kept, and a
+    :class:`StageError` says so when even that one is bent."""
+    tries: list[tuple[float, MapSolution]] = []
+    seeds: list[str | None] = [None, *seed_images(observations)[1:START_IMAGES]]
+    for k, seed in enumerate(seeds):
+        if k:
+            log.warning("marker map bent: corners %.3f mm RMS off their plane (limit %g mm); solving it "
+                        "again from another start image", tries[-1][0], cfg.max_planarity_rms_mm)
+        sol = solve_map(observations, K, size_mm, cfg.loss, cfg.loss_scale_px, cfg.max_observation_rms_px,
+                        cfg.max_frame_rms_px, cfg.min_tag_frames, sigmas, cfg.outlier_noise_factor, seed=seed)
+        flat = planarity_rms_mm(sol.map)
+        tries.append((flat, sol))
+        if cfg.max_planarity_rms_mm <= 0 or flat <= cfg.max_planarity_rms_mm:
+            break
+    flat, best = min(tries, key=lambda t: t[0])
+    if cfg.max_planarity_rms_mm > 0 and flat > cfg.max_planarity_rms_mm:
+        sides = np.array(list(free_side_lengths(best.map, observations, K).values()))
+        spread = float(100 * sides.std() / sides.mean()) if len(sides) > 1 else 0.0
+        blurred = ""
+        if spread > cfg.warn_side_spread_percent:
+            blurred = (f"refocus on the base, film closer or print larger markers (the tags' sides "
+                       f"spread by {spread:.2f} %, their corners disagree); or ")
+        raise StageError(STAGE, f"the marker map is bent: its corners lie {flat:.2f} mm RMS off their plane "
+                                f"(limit {cfg.max_planarity_rms_mm:g} mm) after {len(tries)} solves, so its "
+                                "scale cannot be trusted",
+                         f"{blurred}calibrate the camera (limbscan calibrate: camera.yaml's intrinsics and "
+                         "distortion must be this camera's at this zoom and focus); if the markers are not "
+                         "on one flat surface, set markers.max_planarity_rms_mm: 0")
+    return best
