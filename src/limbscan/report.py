@@ -1,7 +1,8 @@
 """The HTML scan report: one self-contained page (images embedded as data URIs).
 
 Sections: input summary, frame selection, selected frames with mask overlays,
-marker map and camera trajectory, renders of the final mesh from four sides,
+marker map and camera trajectory, the final mesh in an interactive 3D view (three.js,
+inlined: works offline) and rendered from four sides,
 perimeter profile and volume, per-stage timings, and every warning with advice.
 The report is built from whatever the stages have written, so it also documents
 a run that stopped early. Every user-supplied string is HTML-escaped.
@@ -16,15 +17,22 @@ import json
 import logging
 from collections.abc import Collection
 from pathlib import Path
-from typing import Any, cast
+from typing import TYPE_CHECKING, Any, cast
 
 import numpy as np
 
 from limbscan.fileio import read_json_dict, write_text
 from limbscan.inputs import ScanInput
 from limbscan.scanfolder import STAGE_FOLDERS, ScanFolder
+from limbscan.viewer import reduce_mesh, viewer_html, viewer_library_html
+
+if TYPE_CHECKING:
+    import trimesh
 
 log = logging.getLogger(__name__)
+
+VIEWER_FACES = 60000
+"""Triangles of the final mesh in the report's 3D view (more are reduced)."""
 
 SECTIONS = ("input", "frames", "masks", "markers", "mesh", "measurements", "timings", "warnings")
 
@@ -90,9 +98,23 @@ def _frames_strip(scan: ScanFolder, with_masks: bool, n: int = 6) -> str:
     return _img_tag(buf.tobytes(), "image/jpeg", "selected frames with mask overlay") if ok else ""
 
 
-def _mesh_renders(mesh_path: Path) -> str:
+def _mesh_section(mesh_path: Path) -> str:
+    """The final mesh: an interactive 3D view and renders from four sides."""
     if not mesh_path.is_file():
         return '<p class="missing">no final mesh yet</p>'
+    import trimesh
+
+    mesh = cast(trimesh.Trimesh, trimesh.load(mesh_path, force="mesh"))
+    if not isinstance(mesh, trimesh.Trimesh) or len(mesh.faces) == 0:
+        return '<p class="missing">the final mesh holds no triangles</p>'
+    v, f, _ = reduce_mesh(mesh, None, VIEWER_FACES)      # once, for the view and the renders
+    small = trimesh.Trimesh(v, f, process=False)
+    reduced = f" (reduced from {len(mesh.faces)} triangles)" if len(f) < len(mesh.faces) else ""
+    return (viewer_html(small, title=f"interactive 3D view (limb axis up){reduced}")
+            + _mesh_renders(small))
+
+
+def _mesh_renders(mesh: trimesh.Trimesh) -> str:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -100,7 +122,6 @@ def _mesh_renders(mesh_path: Path) -> str:
     import trimesh
     from mpl_toolkits.mplot3d.art3d import Poly3DCollection
 
-    mesh = cast(trimesh.Trimesh, trimesh.load(mesh_path, force="mesh"))
     if len(mesh.faces) > 12000:
         import open3d as o3d
 
@@ -251,8 +272,8 @@ def write_report(scan: ScanFolder, scan_input: ScanInput | None = None, preset: 
                  + (_file_img(scan.markers_plot, "marker map") if "markers" in current
                     else '<p class="missing">not current</p>')
                  + "</section>")
-    parts.append('<section id="mesh"><h2>Final mesh</h2>'
-                 + _mesh_renders(scan.result_file("limb.ply")) + "</section>")
+    mesh_html = _mesh_section(scan.result_file("limb.ply"))
+    parts.append(f'<section id="mesh"><h2>Final mesh</h2>{mesh_html}</section>')
     if meas:
         table = "".join(
             f"<tr><td>{_esc(round(s.get('height_mm', 0), 1))}</td>"
@@ -286,6 +307,7 @@ def write_report(scan: ScanFolder, scan_input: ScanInput | None = None, preset: 
             f"<h1>{_esc(title)}</h1>" + "".join(parts)
             + f"<script type='application/json' id='limbscan-data'>"
               f"{_esc(json.dumps({'sections': list(SECTIONS), 'warnings': len(warnings)}))}"
-              "</script></body></html>")
+              "</script>" + (viewer_library_html() if 'class="limbscan-viewer"' in mesh_html else "")
+            + "</body></html>")
     write_text(scan.report_html, page)
     return scan.report_html

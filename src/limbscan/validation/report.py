@@ -12,6 +12,7 @@ import numpy as np
 from limbscan.validation.accuracy import Comparison
 from limbscan.validation.render import perimeter_plot, render_views
 from limbscan.validation.thresholds import ACCURACY_THRESHOLDS
+from limbscan.viewer import colorbar_html, values_to_colors, viewer_html, viewer_library_html
 
 
 def _fmt(value: Any, digits: int = 3) -> str:
@@ -73,6 +74,15 @@ table{border-collapse:collapse;margin:.5em 0}td,th{border:1px solid #bbb;padding
 img{max-width:100%}code{font-size:90%}"""
 
 
+def _deviation_viewer(comp: Comparison, lim: float) -> str:
+    """The test mesh in 3D (axial frame, limb axis up), coloured as the heat-map."""
+    mesh = comp.test_aligned.copy()
+    mesh.apply_transform(comp.frame)
+    colors = values_to_colors(comp.surface.test_signed_mm, "coolwarm", -lim, lim)
+    bar = colorbar_html("coolwarm", -lim, lim, "signed deviation (mm), grey = outside the ROI")
+    return "<h2>Deviation in 3D</h2>" + viewer_html(mesh, colors, caption=bar)
+
+
 def compare_html(comp: Comparison) -> str:
     """Self-contained HTML report of one comparison."""
     e = html.escape
@@ -95,7 +105,7 @@ def compare_html(comp: Comparison) -> str:
         vmin=-lim,
         vmax=lim,
     )
-    parts = [f"<h2>Deviation heat-map</h2>{_img(heat, 'deviation heat-map')}"]
+    parts = [f"<h2>Deviation heat-map</h2>{_img(heat, 'deviation heat-map')}", _deviation_viewer(comp, lim)]
     if comp.ref_measurements and comp.test_measurements:
         rs, ts = comp.ref_measurements.slices, comp.test_measurements.slices
         png = perimeter_plot(
@@ -132,5 +142,6 @@ Volumes: test {e(_fmt(f["volume_test_ml"], 2))} mL, reference {e(_fmt(f["volume_
 inlier RMSE {reg.inlier_rmse_mm:.4f} mm
 (correspondences within {reg.max_distance_mm:.2f} mm)</p><pre>{e(transform)}</pre>
 {"".join(parts)}
+{viewer_library_html()}
 </body></html>
 """
