@@ -292,3 +292,28 @@ def test_reference_with_hole_inside_roi(sphere: trimesh.Trimesh) -> None:
 def test_roi_longer_than_reference_is_an_error(sphere: trimesh.Trimesh) -> None:
     with pytest.raises(InputError, match=r"REF: .*longer than the limb"):
         compare_meshes(sphere.copy(), sphere, CompareOptions(align=False, roi=RoiSpec(length_mm=500)))
+
+
+def test_deviation_map_shows_where_a_bump_is(sphere: trimesh.Trimesh, tmp_path: Path) -> None:
+    """``compare --deviation OUT.ply``: the test mesh coloured by its signed deviation, the
+    value kept per vertex; a 1.5 mm bump comes out red at the bump, white elsewhere."""
+    test = sphere.copy()
+    top = CENTRE + np.array([R, 0.0, 0.0])
+    d = np.linalg.norm(sphere.vertices - top, axis=1)
+    test.vertices = sphere.vertices + sphere.vertex_normals * (1.5 * np.exp(-0.5 * (d / 6.0) ** 2))[:, None]
+    test.export(tmp_path / "test.ply")
+    sphere.export(tmp_path / "ref.ply")
+    out = tmp_path / "deviation.ply"
+    assert main(["compare", str(tmp_path / "test.ply"), str(tmp_path / "ref.ply"), "--no-align",
+                 "--deviation", str(out)]) == 0
+    dev = trimesh.load(out, process=False)
+    values = np.asarray(dev.metadata["_ply_raw"]["vertex"]["data"]["deviation_mm"])
+    assert len(values) == len(test.vertices)
+    k = int(np.nanargmax(values))
+    assert np.linalg.norm(dev.vertices[k] - top) < 3.0 and values[k] == pytest.approx(1.5, abs=0.05)
+    colours = np.asarray(dev.visual.vertex_colors)[:, :3].astype(int)
+    assert colours[k, 0] > colours[k, 2] + 60  # red at the bump
+    far = d > 30.0
+    assert np.all(np.abs(colours[far, 0] - colours[far, 2]) < 25)  # near white-grey: no deviation
+    assert main(["compare", str(tmp_path / "test.ply"), str(tmp_path / "ref.ply"), "--no-align",
+                 "--deviation", str(tmp_path / "d.stl")]) != 0

@@ -66,6 +66,9 @@ def add_parser(sub: argparse._SubParsersAction, common: argparse.ArgumentParser)
     add_roi_arguments(p)
     p.add_argument("--json", type=Path, metavar="OUT", help="write every figure and pass flag to OUT")
     p.add_argument("--html", type=Path, metavar="OUT", help="write an HTML report with heat-maps to OUT")
+    p.add_argument("--deviation", type=Path, metavar="OUT.ply",
+                   help="write the aligned test mesh coloured by its signed deviation (blue inside, red "
+                        "outside; the value in mm as the vertex property deviation_mm) to OUT.ply")
     p.add_argument(
         "--test-scale",
         type=float,
@@ -93,9 +96,13 @@ def add_parser(sub: argparse._SubParsersAction, common: argparse.ArgumentParser)
 
 def main(args: argparse.Namespace) -> int:
     from limbscan.fileio import write_json, write_text
-    from limbscan.validation.accuracy import CompareOptions, compare_files
+    from limbscan.meshio import write_mesh
+    from limbscan.validation.accuracy import CompareOptions, compare_files, deviation_mesh
     from limbscan.validation.report import compare_html, compare_summary
 
+    if args.deviation is not None and args.deviation.suffix.lower() != ".ply":
+        raise InputError(f"--deviation {args.deviation}: the deviation map is written as PLY",
+                         "give a file name ending in .ply")
     options = CompareOptions(
         align=not args.no_align,
         roi=roi_from_args(args),
@@ -111,4 +118,7 @@ def main(args: argparse.Namespace) -> int:
     if args.html:
         write_text(args.html, compare_html(comp))
         log.info("wrote %s", args.html)
+    if args.deviation:
+        write_mesh(deviation_mesh(comp), args.deviation)
+        log.info("wrote %s", args.deviation)
     return 1 if args.strict and not comp.passed else 0

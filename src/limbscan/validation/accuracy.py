@@ -307,3 +307,21 @@ def compare_files(
     test = load_mesh(test_path, "TEST", test_scale)
     ref = load_mesh(ref_path, "REF", ref_scale)
     return compare_meshes(test, ref, options, str(test_path), str(ref_path))
+
+
+def deviation_mesh(comp: Comparison, limit_mm: float | None = None) -> trimesh.Trimesh:
+    """The aligned test mesh coloured by its signed distance to the reference (blue
+    inside, red outside, white on it; ``limit_mm`` saturates the colours, default the
+    Hausdorff threshold; grey outside the ROI), the distance (mm, NaN outside the ROI)
+    kept as the vertex property ``deviation_mm`` of a PLY file."""
+    import matplotlib
+
+    if limit_mm is None:
+        limit_mm = max(abs(th.limit) for th in ACCURACY_THRESHOLDS if th.key == "hausdorff_mm")
+    d = np.asarray(comp.surface.test_signed_mm, np.float64)
+    rgba = matplotlib.colormaps["coolwarm"](np.clip(np.nan_to_num(d) / limit_mm, -1.0, 1.0) * 0.5 + 0.5)
+    rgba[~np.isfinite(d)] = (0.55, 0.55, 0.55, 1.0)
+    mesh = comp.test_aligned.copy()
+    mesh.visual = trimesh.visual.ColorVisuals(mesh, vertex_colors=(255 * rgba).round().astype(np.uint8))
+    mesh.vertex_attributes["deviation_mm"] = d.astype(np.float32)
+    return mesh
