@@ -7,6 +7,7 @@ approximate (within 0.05 %); the parametric phantoms of ``limbscan.synth``.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 from pathlib import Path
@@ -21,6 +22,7 @@ from limbscan.errors import InputError
 from limbscan.inputs import RoiSpec
 from limbscan.measure.figures import Measurements, measure_mesh, slice_heights, slice_perimeters
 from limbscan.measure.frame import limb_frame
+from limbscan.measure.levels import measure_named_levels
 from limbscan.measure.roi import cut_roi, cut_roi_axial
 from limbscan.meshio import load_mesh
 
@@ -257,6 +259,13 @@ def test_json_keys_and_round_trip() -> None:
     back = Measurements.from_json(doc)
     assert back.volume_ml == m.volume_ml and back.slices == m.slices
     assert m.to_csv().count("\n") == 5
+    # with the named levels (limbscan.measure.levels): in the JSON and as CSV rows
+    figs = measure_named_levels(cylinder(), RoiSpec(length_mm=120.0), np.eye(4),
+                                m.distal_height_mm, m.cut_height_mm)
+    m2 = dataclasses.replace(m, levels=figs)
+    back2 = Measurements.from_json(json.loads(json.dumps(m2.to_json())))
+    assert back2.levels == figs and figs.shape_class == "cylindrical"
+    assert m2.to_csv().count("\n") == 5 + len(figs.levels) == 5 + 3
 
 
 @pytest.mark.parametrize("suffix", ["stl", "ply", "obj"])

@@ -266,7 +266,7 @@ def test_smooth_and_measure_stages_through_runner(tmp_path: Path) -> None:
     assert doc["volume_ml"] == pytest.approx(clean.volume_ml, rel=0.03)
     for a, b in zip(clean.slices[:8], doc["slices"][:8], strict=True):
         assert b["perimeter_mm"] == pytest.approx(a.perimeter_mm, rel=0.02)
-    assert scan.measurements_csv.read_text().count("\n") == 11
+    assert scan.measurements_csv.read_text().count("\n") == 11 + len(doc["levels"])
     assert scan.measure_plot.stat().st_size > 10_000
     assert read_json(scan.measure_report)["roi_mesh"]["watertight"] is True
 
@@ -284,6 +284,7 @@ def test_smooth_and_measure_stages_through_runner(tmp_path: Path) -> None:
         assert back.volume / 1000.0 == pytest.approx(doc["volume_ml"], rel=1e-6), name
     assert read_json(scan.result_file("measurements.json"))["volume_ml"] == doc["volume_ml"]
     assert scan.result_file("measurements.csv").is_file()
+    assert scan.result_file("limb.aop").read_text().startswith("AAOP1\n")
 
     # unchanged inputs: both stages are skipped on a second run
     again = run_pipeline(scan, config, scan_input, stages=_stages())

@@ -8,6 +8,8 @@ overrides). The pipeline only ever reads it.
 
 from __future__ import annotations
 
+import math
+import re
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, ClassVar, Literal
@@ -95,6 +97,15 @@ class RoiSpec(Checked):
     """Height of the cut plane above the base (marker plane)."""
     landmark_mm: tuple[float, float, float] | None = None
     """A landmark point (mm, marker frame) the cut plane passes through (e.g. MPT, BAR)."""
+    levels: dict[str, Any] = field(default_factory=dict)
+    """Named measuring levels (e.g. ISO 8548-2's ``MPT``, ``MJL``): each a distance from
+    the distal end along the axis (mm), or a point ``[x, y, z]`` (mm, marker frame) whose
+    height on the axis is the level's. None given: the measure stage's default levels."""
+
+    def named_levels(self) -> list[tuple[str, float | tuple[float, float, float]]]:
+        """``levels`` as (name, distance from the distal end | point) in the given order."""
+        return [(str(k), float(v) if isinstance(v, int | float) else
+                 (float(v[0]), float(v[1]), float(v[2]))) for k, v in self.levels.items()]
 
     def check(self, source: str) -> None:
         given = [n for n in ("length_mm", "height_mm", "landmark_mm") if getattr(self, n) is not None]
@@ -104,6 +115,32 @@ class RoiSpec(Checked):
             v = getattr(self, name)
             if v is not None and v <= 0:
                 raise ConfigError(f"{source}: 'roi.{name}' must be positive, got {v}")
+        for key, v in self.levels.items():
+            _check_level(source, key, v)
+
+
+LEVEL_NAME = re.compile(r"[A-Za-z][A-Za-z0-9_.+-]{0,31}")
+
+
+def _check_level(source: str, key: Any, v: Any) -> None:
+    """One ``roi.levels`` entry: a short name, a distance (0-3000 mm) or a point."""
+    if not isinstance(key, str) or not LEVEL_NAME.fullmatch(key):
+        raise ConfigError(f"{source}: 'roi.levels' name {str(key)[:40]!r} is not a level name",
+                          "use a letter then up to 31 letters, digits or _ . + - (e.g. MPT)")
+    what = f"{source}: 'roi.levels.{key}'"
+
+    def number(x: Any) -> bool:
+        return isinstance(x, int | float) and not isinstance(x, bool) and math.isfinite(x)
+
+    if number(v):
+        if not 0 <= v <= 3000:
+            raise ConfigError(f"{what} must be a distance of 0 to 3000 mm from the distal "
+                              f"end, got {v}")
+        return
+    if isinstance(v, list | tuple) and len(v) == 3 and all(number(x) for x in v):
+        return
+    raise ConfigError(f"{what} must be a distance from the distal end (mm) or a point "
+                      f"[x, y, z] (mm, marker frame), got {str(v)[:40]}")
 
 
 @dataclass(frozen=True)
@@ -116,6 +153,8 @@ class ScanInfo(Checked):
     limb: Literal["TT", "TF", "unknown"] = "unknown"
     """Amputation level: transtibial (TT) or transfemoral (TF)."""
     roi: RoiSpec = field(default_factory=RoiSpec)
+    side: Literal["left", "right", "unknown"] = "unknown"
+    """Side of the residual limb (the AOP export's LEFT / RIGHT / NONE)."""
     preset: str | None = None
     """Preset used when ``--preset`` is not given."""
     config: dict[str, Any] = field(default_factory=dict)

@@ -89,7 +89,7 @@ STAGES: tuple[Stage, ...] = (
     Stage("smooth", "limbscan.stages.smooth:smooth", ("smooth",), ("pymeshlab", "trimesh"),
           "clean-up and surface-preserving smoothing"),
     Stage("measure", "limbscan.stages.measure:measure", ("measure",), ("trimesh",),
-          "ROI volume, perimeters and exports", scan_keys=("roi", "limb", "subject")),
+          "ROI volume, perimeters and exports", scan_keys=("roi", "limb", "side", "subject")),
 )
 
 STAGE_NAMES = tuple(s.name for s in STAGES)

@@ -72,7 +72,10 @@ RESULT_MESHES = ("limb.ply", "limb.stl", "limb.obj")
 """The smoothed limb in the axial frame, as ``result/`` publishes it."""
 RESULT_ROI_MESHES = ("limb_roi.ply", "limb_roi.stl")
 """The watertight ROI, capped at the cut."""
-RESULT_FILES = (*RESULT_MESHES, *RESULT_ROI_MESHES, "measurements.json", "measurements.csv")
+RESULT_AOP = "limb.aop"
+"""The limb for socket CAD/CAM: AOP text (:mod:`limbscan.measure.aop`)."""
+RESULT_FILES = (*RESULT_MESHES, *RESULT_ROI_MESHES, RESULT_AOP, "measurements.json",
+                "measurements.csv")
 """What ``result/`` publishes from the measure stage's folder."""
 
 
@@ -92,6 +95,14 @@ class ScanFolder:
                              f"{self.input_dir}",
                              "choose a --work folder outside the input folder (it is read-only)")
         self._building: dict[str, Path] = {}
+
+    @classmethod
+    def of_work_dir(cls, work_dir: Path) -> ScanFolder:
+        """A work folder given alone, to read what it holds (e.g. ``result/``): its input
+        folder is taken to be the default one (``X`` beside ``X.limbscan``) and is not read."""
+        work = Path(work_dir).resolve()
+        stem = work.name.removesuffix(".limbscan")
+        return cls(work.parent / (stem if stem and stem != work.name else f"{work.name}.input"), work)
 
     # ------------------------------------------------------------------ layout
     def create(self) -> None:
@@ -466,6 +477,10 @@ class ScanFolder:
         if name not in RESULT_FILES:
             raise ValueError(f"{name} is not a published result")
         write_mesh(mesh, self.stage_dir("measure") / name)
+
+    def save_aop(self, text: str) -> None:
+        """``limb.aop`` (AOP text) for ``result/``, written into the measure stage's folder."""
+        write_text(self.stage_dir("measure") / RESULT_AOP, text)
 
     def load_measurements(self) -> dict[str, Any] | None:
         """The published ``result/measurements.json`` (None before the measure stage ran)."""

@@ -16,6 +16,7 @@ import trimesh
 from limbscan.errors import InputError
 from limbscan.inputs import RoiSpec
 from limbscan.measure.frame import Axis, _to_frame, limb_frame
+from limbscan.measure.levels import LevelFigures
 from limbscan.measure.roi import RoiCut, cut_roi_axial
 from limbscan.measure.sections import _plane_offset, _section, _section_figures
 
@@ -64,8 +65,14 @@ class Measurements:
     """The axis choice the axial frame came from."""
     frame: list[list[float]] = field(default_factory=lambda: np.eye(4).tolist())
     """4x4 transform from mesh coordinates into the axial frame."""
+    levels: LevelFigures | None = None
+    """Named levels, residual limb length and shape class (:mod:`limbscan.measure.levels`)."""
 
     def to_json(self) -> dict[str, Any]:
+        extra = self.levels.to_json() if self.levels is not None else {}
+        return {**self._base_json(), **extra}
+
+    def _base_json(self) -> dict[str, Any]:
         return {
             "volume_ml": self.volume_ml,
             "surface_area_cm2": self.surface_area_cm2,
@@ -90,19 +97,33 @@ class Measurements:
                    distal_height_mm=float(data.get("distal_height_mm", 0.0)),
                    cap_area_cm2=float(data.get("cap_area_cm2", 0.0)),
                    axis=str(data.get("axis", "base-normal")),
-                   frame=data.get("frame", np.eye(4).tolist()))
+                   frame=data.get("frame", np.eye(4).tolist()),
+                   levels=LevelFigures.from_json(data) if "levels" in data else None)
 
     def to_csv(self) -> str:
-        """One row per slice, with the ROI figures repeated on each row."""
+        """One row per slice, with the ROI figures repeated on each row; with ``levels``,
+        then one row per named level (``slice`` empty, ``level`` its name) and four more
+        columns: the level, its distance from the distal end, the residual limb length
+        and the shape class (repeated)."""
         buf = io.StringIO()
         writer = csv.writer(buf, lineterminator="\n")
+        lv = self.levels
         writer.writerow(["slice", "height_mm", "perimeter_mm", "area_mm2", "width_ml_mm",
-                         "width_ap_mm", "volume_ml", "surface_area_cm2", "roi_length_mm"])
+                         "width_ap_mm", "volume_ml", "surface_area_cm2", "roi_length_mm"]
+                        + (["level", "from_distal_mm", "residual_limb_length_mm", "shape_class"]
+                           if lv is not None else []))
+        roi = [f"{self.volume_ml:.4f}", f"{self.surface_area_cm2:.4f}", f"{self.roi_length_mm:.3f}"]
+        clin = [f"{lv.residual_limb_length_mm:.3f}", lv.shape_class] if lv is not None else []
         for i, s in enumerate(self.slices, 1):
             writer.writerow([i, f"{s.height_mm:.3f}", f"{s.perimeter_mm:.3f}",
                              f"{s.area_mm2:.2f}", f"{s.width_ml_mm:.3f}", f"{s.width_ap_mm:.3f}",
-                             f"{self.volume_ml:.4f}", f"{self.surface_area_cm2:.4f}",
-                             f"{self.roi_length_mm:.3f}"])
+                             *roi] + (["", f"{self.distal_height_mm - s.height_mm:.3f}", *clin]
+                                      if lv is not None else []))
+        for level in lv.levels if lv is not None else []:
+            writer.writerow(["", f"{level.height_mm:.3f}", f"{level.perimeter_mm:.3f}",
+                             f"{level.area_mm2:.2f}", f"{level.width_ml_mm:.3f}",
+                             f"{level.width_ap_mm:.3f}", *roi, level.name,
+                             f"{level.from_distal_mm:.3f}", *clin])
         return buf.getvalue()
 
 
