@@ -29,7 +29,11 @@ def _fake_run(tmp_path: Path) -> ScanFolder:
     write_json(scan.result_file("measurements.json"), {
         "volume_ml": 1178.1, "surface_area_cm2": 550.0, "roi_length_mm": 150.0,
         "slices": [{"height_mm": float(h), "perimeter_mm": 314.16, "area_mm2": 7854.0,
-                    "width_ml_mm": 100.0, "width_ap_mm": 100.0} for h in np.linspace(7.5, 142.5, 10)]})
+                    "width_ml_mm": 100.0, "width_ap_mm": 100.0} for h in np.linspace(7.5, 142.5, 10)],
+        "levels": [{"name": "MPT<b>", "height_mm": 150.0, "from_distal_mm": 150.0, "perimeter_mm": 314.16,
+                    "area_mm2": 7854.0, "width_ml_mm": 100.0, "width_ap_mm": 99.5}],
+        "residual_limb_length_mm": 150.0, "residual_limb_length_from": "MPT<b>",
+        "shape_class": "cylindrical"})
     write_json(scan.timings_file, {"stages": {"frames": {"status": "ran", "seconds": 3.0, "peak_mb": 200},
                                               "masks": {"status": "ran", "seconds": 5.0, "peak_mb": 300}},
                                    "total_seconds": 8.0, "peak_mb": 300})
@@ -48,6 +52,8 @@ def test_report_has_every_section_and_escapes(tmp_path: Path) -> None:
     assert "<img src=x" not in page and "scan&lt;img src=x onerror=alert(1)&gt;&amp;" in page
     assert "tag &lt;7&gt;" in page
     assert "1178.1 mL" in page
+    assert "Standard levels" in page and "MPT&lt;b&gt;" in page and "<td>99.5</td>" in page
+    assert "shape <b>cylindrical</b>" in page
     assert "above 1 px" in page                    # derived warning from the marker RMS
     assert "38 frames used (and 91 further video frames for the map alone)" in page
     assert page.count("data:image/png;base64,") >= 3   # mesh renders, perimeters, timings

@@ -170,6 +170,25 @@ def _perimeter_plot(meas: dict[str, Any]) -> str:
     return _fig_img(fig, "perimeter profile")
 
 
+def _levels_html(meas: dict[str, Any]) -> str:
+    """The standard levels' table, the residual limb length and the shape class."""
+    levels = meas.get("levels") or []
+    if not levels:
+        return ""
+    keys = (("from_distal_mm", 1), ("perimeter_mm", 1), ("area_mm2", 0), ("width_ml_mm", 1),
+            ("width_ap_mm", 1))
+    rows = "".join(f"<tr><td>{_esc(lv.get('name', ''))}</td>"
+                   + "".join(f"<td>{_esc(round(float(lv.get(k, 0)), n))}</td>" for k, n in keys) + "</tr>"
+                   for lv in levels)
+    length = meas.get("residual_limb_length_mm")
+    summary = (f"<p>residual limb length <b>{_esc(round(float(length), 1))} mm</b> (from "
+               f"{_esc(meas.get('residual_limb_length_from', ''))}), shape "
+               f"<b>{_esc(meas.get('shape_class', ''))}</b></p>" if length is not None else "")
+    return ("<h3>Standard levels</h3>" + summary
+            + "<table><tr><th>level</th><th>from the distal end (mm)</th><th>perimeter (mm)</th>"
+              "<th>area (mm²)</th><th>ML width (mm)</th><th>AP width (mm)</th></tr>" + rows + "</table>")
+
+
 def _timing_bars(timings: dict[str, Any]) -> str:
     stages = timings.get("stages") or {}
     if not stages:
@@ -285,7 +304,7 @@ def write_report(scan: ScanFolder, scan_input: ScanInput | None = None, preset: 
                      f"ROI length {_esc(round(meas.get('roi_length_mm', 0.0), 1))} mm</p>"
                      + _perimeter_plot(meas)
                      + "<table><tr><th>height (mm)</th><th>perimeter (mm)</th><th>area (mm²)</th></tr>"
-                     + table + "</table></section>")
+                     + table + "</table>" + _levels_html(meas) + "</section>")
     else:
         parts.append('<section id="measurements"><h2>Volume and perimeters</h2>'
                      '<p class="missing">not measured yet</p></section>')
