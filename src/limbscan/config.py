@@ -434,8 +434,9 @@ class MeasureConfig(Checked):
     every this many mm distal of it (a transtibial measuring form's 5 cm steps)."""
     aop_slice_mm: float = 5.0
     """Slice spacing of ``result/limb.aop`` (mm, from the distal end)."""
-    aop_spokes: int = 72
-    """Spokes (radii) per slice of ``result/limb.aop`` (72: every 5 degrees)."""
+    aop_spokes: int = 120
+    """Spokes (radii) per slice of ``result/limb.aop`` (120: every 3 degrees; the spokes'
+    inscribed polygon loses 0.05 % of the volume, 72 spokes (AmpScan's default) 0.13 %)."""
 
 
 @dataclass(frozen=True)
