@@ -88,15 +88,15 @@ def markdown_table(first: str, results: dict[str, dict[str, Any]], keys: list[st
     """One row per result (its name in column ``first``), the ``keys`` as columns."""
     lines = [f"| {first} | " + " | ".join(keys) + " |", "|" + "---|" * (len(keys) + 1)]
     for name, r in results.items():
-        lines.append(f"| {name} | " + " | ".join(f"{r[k]:.4g}" if isinstance(r.get(k), float) else str(r.get(k, "-"))
-                                               for k in keys) + " |")
+        cells = (f"{r[k]:.4g}" if isinstance(r.get(k), float) else str(r.get(k, "-")) for k in keys)
+        lines.append(f"| {name} | " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
 
 
 def bench_one(folder: Path, every: int, correct_dilation: bool = True, tone: str = "linear",
               linear_blur: float = 0.0, preset: str = "ci",
               dilation_edge: str | None = None, markers_options: dict[str, Any] | None = None,
-              ) -> dict[str, Any]:
+              frames_options: dict[str, Any] | None = None) -> dict[str, Any]:
     truth_m = InputFolder(folder).load_truth_markers()
     truth_c = InputFolder(folder).load_truth_cameras()
     gt_frames = {f["index"]: f for f in truth_c["frames"]}
@@ -127,7 +127,9 @@ def bench_one(folder: Path, every: int, correct_dilation: bool = True, tone: str
             config = PipelineConfig(markers=markers_cfg)
         else:  # the frames stage A selects, with the preset's settings
             frames = next(s for s in STAGES if s.name == "frames")
-            config = dataclasses.replace(load_preset(preset), markers=markers_cfg)
+            base = load_preset(preset)
+            config = dataclasses.replace(base, markers=markers_cfg,
+                                         frames=dataclasses.replace(base.frames, **(frames_options or {})))
         stages = (frames, Stage("markers", "limbscan.stages.markers:map_markers", ("markers",)))
         t0 = time.perf_counter()
         outcomes = run_pipeline(scan, config, scan_input, stages=stages)

@@ -49,6 +49,9 @@ CONDITIONS: dict[str, dict[str, Any]] = {
 set of the real-camera issue (small markers, long focus, close range, strong radial
 distortion, defocus, noise, JPEG, uneven light, 12-25 views)."""
 
+FRAMES_OPTIONS: dict[str, dict[str, Any]] = {"12 views": {"min_frames": 8}}
+"""Stage A settings of a condition (the photo preset asks for 15 photos at least)."""
+
 KEYS = ["frames_used", "tags_mapped", "scale_error_percent", "planarity_rms_mm", "corner_rms_rigid_mm",
         "observations_dropped", "frame_rms_max_px", "camera_centre_median_mm", "stage_seconds"]
 REQUIREMENTS = {"scale_error_percent": 0.1, "planarity_rms_mm": 0.1}
@@ -66,7 +69,8 @@ def run_condition(name: str, extra: dict[str, Any], seed: int, args: argparse.Na
         synthesize(args.phantom, folder, preset="photo", seed=seed, overwrite=True,
                    width=width, height=height, **synth)
     try:
-        r = bench_one(folder, 0, preset="photo", markers_options=options)
+        r = bench_one(folder, 0, preset="photo", markers_options=options,
+                      frames_options=FRAMES_OPTIONS.get(name))
     except LimbscanError as exc:  # a clear error is an accepted outcome
         return {"synth_options": extra, "seed": seed, "error": exc.one_line()}
     r["observations_dropped"] = r.get("observations_dropped", 0)
