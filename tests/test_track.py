@@ -4,6 +4,7 @@ by known volumes, a local bulge, moved scans, and bad input."""
 from __future__ import annotations
 
 import json
+import re
 from pathlib import Path
 from typing import Any
 
@@ -123,7 +124,8 @@ def test_outputs(tracked: dict[str, Any]) -> None:
     assert len(list((out / "change_maps").glob("*.png"))) == 5
     page = (out / "track.html").read_text()
     assert 'id="viewer"' in page and "data:image/png;base64," in page
-    assert "http://" not in page and "https://" not in page
+    assert page.count('class="limbscan-viewer"') == 5  # a 3D change map per scan but the reference
+    assert not re.search(r"https?://(?!www\.w3\.org/)", page)  # offline: no URL but XML namespaces
     assert "plus one" in page and "2026-02-02T09:30" in page
     assert (out / "trend.png").stat().st_size > 10_000
 

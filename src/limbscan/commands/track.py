@@ -136,7 +136,7 @@ def summary(track: Any) -> str:
 def main(args: argparse.Namespace) -> int:
     from limbscan.fileio import write_text
     from limbscan.track.analysis import summary_rows, track_series
-    from limbscan.track.outputs import TrackFolder, write_outputs
+    from limbscan.track.outputs import TrackFolder, change_viewers_html, write_outputs
     from limbscan.track.page import track_html
     from limbscan.track.series import load_series
 
@@ -146,7 +146,7 @@ def main(args: argparse.Namespace) -> int:
     folder = TrackFolder(args.out)
     pictures = write_outputs(track, folder)
     write_text(folder.csv, csv_text(summary_rows(track)))
-    write_text(folder.html, track_html(track, pictures))
+    write_text(folder.html, track_html(track, pictures, viewer_html=change_viewers_html(track)))
     print(summary(track))
     for w in track.warnings:
         print(f"WARNING: {w}")

@@ -159,3 +159,18 @@ def write_outputs(track: Track, folder: TrackFolder) -> dict[str, bytes]:
     doc["change_map_limit_mm"] = lim
     write_json(folder.json, doc)
     return pictures
+
+
+def change_viewers_html(track: Track) -> str:
+    """Interactive 3D views of every scan's change map (the reference surface coloured by
+    the change, the colour scale shared by the series), with the viewer library once."""
+    from limbscan.viewer import colorbar_html, viewer_html, viewer_library_html
+
+    lim = map_limit_mm(track)
+    views = [viewer_html(track.reference, _colours(r.change_mm, lim), title=f"{r.scan.label} "
+                         f"({r.scan.spec.date_text}): change vs the reference")
+             for r in track.results if r.change_mm is not None]
+    if not views:
+        return ""
+    return (viewer_library_html() + colorbar_html("coolwarm", -lim, lim, "change (mm): + = grew")
+            + "".join(views))
