@@ -333,10 +333,11 @@ def test_stage_maps_tags_that_are_not_coplanar(tmp_path: Path) -> None:
     assert report["frame_rms_px"]["max"] < 1.0
 
 
-def test_stage_undistorts_corners(tmp_path: Path) -> None:
+@pytest.mark.parametrize("dist", [np.array([-0.12, 0.05, 0.001, -0.0005, 0.0]),
+                                  np.array([-0.4, 0.15, 0.0, 0.0, 0.0])], ids=["mild", "k1=-0.4"])
+def test_stage_undistorts_corners(tmp_path: Path, dist: np.ndarray) -> None:
     centres = ring(RING_IDS)
     poses = orbit(8, seed=2)
-    dist = np.array([-0.12, 0.05, 0.001, -0.0005, 0.0])
     cam = CameraIntrinsics("OPENCV", W, H, K[0, 0], K[1, 1], K[0, 2], K[1, 2], *dist)
     scan, scan_input = make_scan(tmp_path, render_frames(centres, poses, dist=dist), camera=cam)
     run_markers(scan, scan_input)
@@ -345,6 +346,29 @@ def test_stage_undistorts_corners(tmp_path: Path) -> None:
     assert acc["corner_rms"] <= 0.08
     assert acc["scale_err"] <= 0.001
     assert read_json(scan.markers_report)["frame_rms_px"]["max"] < 1.0
+
+
+def test_dilation_is_removed_in_the_recorded_image() -> None:
+    """With distortion, the outline dilation (measured in the image as recorded) moves the
+    sides there: undistorted, a 0.3 px shift near the edge of a k1 = -0.45 image is 0.87 px
+    of side, not 0.63 px (barrel distortion squeezes the image's edges)."""
+    from limbscan.markers.geometry import distort_points
+    from limbscan.markers.refine import _edge_offsets
+
+    Kd = np.array([[1550.0, 0, 1000], [0, 1550, 750], [0, 0, 1]])
+    dist = np.array([-0.45, 0.2, 0.0, 0.0, 0.0])
+    seen = np.array([[1700.0, 1200], [1760, 1200], [1760, 1260], [1700, 1260]])
+    und = undistort_points(seen, Kd, dist)
+    assert np.abs(distort_points(und, Kd, dist) - seen).max() < 1e-6
+    expected = undistort_points(seen - 0.3 * _edge_offsets(seen[None])[0], Kd, dist)
+    got = remove_dilation({7: und}, 0.3, (Kd, dist))[7]
+    assert np.abs(got - expected).max() < 1e-6
+
+    def side(c: np.ndarray) -> float:
+        return float(np.linalg.norm(np.roll(c, -1, axis=0) - c, axis=1).mean())
+
+    assert side(und) - side(got) == pytest.approx(0.874, abs=0.01)
+    assert side(und) - side(remove_dilation({7: und}, 0.3)[7]) == pytest.approx(0.630, abs=0.01)
 
 
 def test_other_dictionary_and_size_from_scan_yaml(tmp_path: Path) -> None:

@@ -118,16 +118,17 @@ class MarkerDetector:
             out.tags[tag_id] = q
             if delta is not None:
                 deltas[tag_id] = delta
+        lens = (K, dist) if K is not None and dist is not None and np.any(dist != 0) else None
         if len(deltas) >= 2 and out.tags:
             # one shift per image: the tone curve and blur are the image's, the toner the print's
             out.dilation_px = float(np.median(list(deltas.values())))
             if self.dilation_per_tag:
                 # ... or each measured tag its own (blur and defocus vary across the image);
                 # the others get the image's median
-                out.tags = {i: remove_dilation({i: q}, deltas.get(i, out.dilation_px))[i]
+                out.tags = {i: remove_dilation({i: q}, deltas.get(i, out.dilation_px), lens)[i]
                             for i, q in out.tags.items()}
             else:
-                out.tags = remove_dilation(out.tags, out.dilation_px)
+                out.tags = remove_dilation(out.tags, out.dilation_px, lens)
         return out
 
 

@@ -69,11 +69,12 @@ def suggest_dictionary(frames: list[Path], current: str) -> str | None:
     return None
 
 
-def fill_dilation(observations: dict[str, FrameObservations],
-                  dilations: dict[str, float]) -> dict[str, Any]:
+def fill_dilation(observations: dict[str, FrameObservations], dilations: dict[str, float],
+                  camera: CameraIntrinsics | None = None) -> dict[str, Any]:
     """Give the frames whose own outline dilation could not be measured (markers too
     small or too oblique for the inner border edges) the scan's median: one camera,
-    one tone curve, one print."""
+    one tone curve, one print (applied through ``camera``'s distortion, as measured)."""
+    lens = (camera.K, camera.dist) if camera is not None and camera.has_distortion else None
     report: dict[str, Any] = {"frames_measured": len(dilations), "frames_given_median": 0,
                               "median_px": None}
     if not dilations:
@@ -85,7 +86,7 @@ def fill_dilation(observations: dict[str, FrameObservations],
     report["p10_p90_px"] = [round(float(v), 4) for v in np.percentile(list(dilations.values()), [10, 90])]
     for name, tags in observations.items():
         if tags and name not in dilations:
-            observations[name] = remove_dilation(tags, median)
+            observations[name] = remove_dilation(tags, median, lens)
             report["frames_given_median"] += 1
     log.info("marker outline dilation %.3f px (median of %d frames; given to %d more)",
              median, len(dilations), report["frames_given_median"])

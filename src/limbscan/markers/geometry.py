@@ -67,6 +67,15 @@ def undistort_points(pts: np.ndarray, K: np.ndarray, dist: np.ndarray) -> np.nda
     return np.asarray(out).reshape(-1, 2)
 
 
+def distort_points(pts: np.ndarray, K: np.ndarray, dist: np.ndarray) -> np.ndarray:
+    """Undistorted pixel coordinates (same K) back to the distorted image's pixels."""
+    pts = np.asarray(pts, np.float64).reshape(-1, 2)
+    xn = np.column_stack([(pts[:, 0] - K[0, 2]) / K[0, 0], (pts[:, 1] - K[1, 2]) / K[1, 1],
+                          np.ones(len(pts))])
+    out, _ = cv2.projectPoints(xn, np.zeros(3), np.zeros(3), K, dist)
+    return np.asarray(out).reshape(-1, 2)
+
+
 def triangulate(K: np.ndarray, poses: Sequence[np.ndarray], uv: np.ndarray) -> np.ndarray:
     """Linear (DLT) triangulation of one point seen at ``uv`` (n, 2) by cameras ``poses``."""
     rows = []

@@ -8,7 +8,7 @@ from collections.abc import Sequence
 import cv2
 import numpy as np
 
-from limbscan.markers.geometry import FrameObservations, undistort_points
+from limbscan.markers.geometry import FrameObservations, distort_points, undistort_points
 
 
 def refine_corners(gray: np.ndarray, quad: np.ndarray, cells: int, iterations: int = 3,
@@ -272,11 +272,24 @@ def border_dilation(img: np.ndarray, quad: np.ndarray, black: np.ndarray, iterat
     return float(np.median(all_d))
 
 
-def remove_dilation(tags: FrameObservations, dilation_px: float) -> FrameObservations:
-    """The tags' corners with every side moved inward by ``dilation_px`` (px)."""
+def remove_dilation(tags: FrameObservations, dilation_px: float,
+                    undistort: tuple[np.ndarray, np.ndarray] | None = None) -> FrameObservations:
+    """The tags' corners with every side moved inward by ``dilation_px`` (px).
+
+    The dilation is measured in the image as the camera recorded it; with ``undistort =
+    (K, dist)`` the (undistorted) corners are taken back into that image, moved there and
+    undistorted again, so the shift follows the lens's local magnification (barrel
+    distortion squeezes the image's edges: a shift of 0.3 px there is more after
+    undistortion)."""
     if not tags:
         return tags
     tag_ids = sorted(tags)
     stacked = np.stack([tags[i] for i in tag_ids])
-    moved = stacked - dilation_px * _edge_offsets(stacked)
+    if undistort is None:
+        moved = stacked - dilation_px * _edge_offsets(stacked)
+    else:
+        K, dist = undistort
+        seen = distort_points(stacked.reshape(-1, 2), K, dist).reshape(stacked.shape)
+        moved_seen = seen - dilation_px * _edge_offsets(seen)
+        moved = undistort_points(moved_seen.reshape(-1, 2), K, dist).reshape(stacked.shape)
     return {i: moved[k] for k, i in enumerate(tag_ids)}

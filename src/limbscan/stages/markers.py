@@ -70,7 +70,7 @@ def map_markers(scan: ScanFolder, config: PipelineConfig, scan_input: ScanInput)
 
     found = detect_all(_read_frames(frames + extra_frames, camera, camera_path), detector, camera)
     observations = found.observations
-    dilation_report = fill_dilation(observations, found.dilations) if cfg.correct_dilation else None
+    dilation_report = fill_dilation(observations, found.dilations, camera) if cfg.correct_dilation else None
     selected = {p.name for p in frames}
     extra_names = {p.name for p in extra_frames} - selected
     extra_obs = {n: observations.pop(n) for n in extra_names}
