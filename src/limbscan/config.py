@@ -216,19 +216,22 @@ class MarkersConfig(Checked):
     dilation_edge: Literal["level", "centroid"] = "level"
     """How the border's inner edges are located for ``correct_dilation``: 'level' as the
     outer edges are (where the profile crosses the mean of its ends; both polarities
-    measured alike); 'centroid' by the centroid of the gradient (the ``ci`` preset: on
-    its 20-28 px synthetic markers it cancels the renderer's mipmap blur better)."""
+    measured alike); 'centroid' by the centroid of the gradient (it cancels the synthetic
+    renderer's mipmap blur on 20-28 px markers, but is 0.05-0.1 % worse in scale on the
+    real-like conditions)."""
     dilation_per_tag: bool = False
     """With ``correct_dilation``, remove each tag's own measured dilation (blur and defocus
     vary across an image) instead of the image's median; tags whose inner edges cannot be
-    measured (borders under 4 px) get the median. The ``ci`` preset: see docs/stages/markers.md."""
-    common_level: bool = False
+    measured (borders under 4 px) get the median. On the real-like conditions it is better
+    on sharp markers and worse under defocus (a 1.5 px blur: -0.23 % instead of -0.01 %)."""
+    common_level: bool = True
     """Locate each marker side's outer edge at one grey level, the median of its profiles'
     mid-levels, instead of each profile at the mean of its own two-sample ends (and, with
-    ``dilation_edge: level``, the inner edges of that side's border at the same level). The
-    ``ci`` preset: on its renders it puts every map's corners within 0.05 mm (see
-    docs/stages/markers.md); on the ``photo`` and ``video`` presets' 'level' inner edges it
-    is mixed on renders, so they keep it off until it is measured on real photographs."""
+    ``dilation_edge: level``, the inner edges of that side's border at the same level). On
+    real photographs of a ChArUco board it kept the scale within -0.011 ... +0.060 % on three
+    cameras (per-profile levels: up to +1.27 %); on the real-like renders of
+    ``scripts/bench_markers_conditions.py`` it took a 1.5 px defocus from -0.41 to -0.01 %
+    and the RMS scale error over the conditions from 0.15 to 0.08 %."""
     warn_side_spread_percent: float = 0.2
     """Warn (log and ``report.json`` ``warnings``) when the tags' freely re-triangulated
     sides spread by more than this (%): corners that disagree this much (blurred, small or

@@ -6,10 +6,6 @@ frames:
   marker_frames: 200       # every locally sharp frame sharpens the map (960x540: TF corner RMS 0.12 -> 0.06 mm)
   window_s: 0.3            # the ci camera turns ~150 deg/s: a 1 s window spans half a ring
                            # and its median threshold dropped runs of sharp frames (60-100 deg gaps)
-markers:
-  dilation_edge: centroid  # 20-28 px markers: docs/stages/markers.md (level: +0.12-0.17 % scale here)
-  dilation_per_tag: true   # each tag's own blur: corner RMS 0.040-0.065 -> 0.037-0.055 mm
-  common_level: true       # one grey level per side: real TT shape 0.054 -> 0.050 mm (docs/stages/markers.md)
 sfm:
   max_image_size: 960
   max_num_features: 4096
