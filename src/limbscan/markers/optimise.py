@@ -48,7 +48,7 @@ class Residuals:
 
 def optimise_map(m: MarkerMap, observations: Mapping[str, FrameObservations], K: np.ndarray,
                  loss: str = "huber", loss_scale_px: float = 1.0, max_nfev: int = 200,
-                 sigmas: Mapping[str, Mapping[int, float]] | None = None,
+                 sigmas: Mapping[str, Mapping[int, float]] | None = None, ftol: float = 1e-6,
                  ) -> tuple[MarkerMap, Residuals]:
     """Jointly refine every tag pose and every camera pose of ``m``.
 
@@ -127,7 +127,7 @@ def optimise_map(m: MarkerMap, observations: Mapping[str, FrameObservations], K:
     result = least_squares(residuals, pack(), jac="2-point", jac_sparsity=sparsity.tocsr(),
                            loss=loss, f_scale=loss_scale_px, x_scale="jac", method="trf",
                            tr_solver="lsmr", tr_options={"atol": 1e-12, "btol": 1e-12},
-                           max_nfev=max_nfev, xtol=1e-10, ftol=1e-6)
+                           max_nfev=max_nfev, xtol=1e-10, ftol=ftol)
     log.debug("marker map optimisation: %s, cost %.4g -> %.4g, %d evaluations",
               result.message, 0.5 * np.sum(residuals(pack()) ** 2), result.cost, result.nfev)
     Rc, tc, Rt, tt = unpack(result.x)
@@ -139,7 +139,7 @@ def optimise_map(m: MarkerMap, observations: Mapping[str, FrameObservations], K:
                           int(result.nfev))
 
 
-LOSS_SCHEDULE = (8.0, 2.0, 1.0)
+LOSS_SCHEDULE = (8.0, 1.0)
 """Robust-loss scales (multiples of ``loss_scale_px``) of successive optimisations: a wide
 scale first (nearly least squares: every observation pulls, so a poor start cannot settle
 in a bent minimum where many good observations sit in the loss's flat tail), then the
@@ -149,17 +149,20 @@ stage's own scale."""
 def optimise_converged(m: MarkerMap, observations: Mapping[str, FrameObservations], K: np.ndarray,
                        loss: str = "huber", loss_scale_px: float = 1.0,
                        sigmas: Mapping[str, Mapping[int, float]] | None = None,
-                       schedule: Sequence[float] = LOSS_SCHEDULE, max_restarts: int = 4,
+                       schedule: Sequence[float] = LOSS_SCHEDULE, max_restarts: int = 3,
                        ) -> tuple[MarkerMap, Residuals]:
-    """:func:`optimise_map` through the loss ``schedule``, each scale restarted until the
-    cost stops falling (a trust-region solve can stop early on a plateau: a restart
-    with a fresh trust region shows it by falling further)."""
+    """:func:`optimise_map` through the loss ``schedule``, each scale restarted while a
+    restart lowers the cost by more than 0.1 % (a trust-region solve can stop early on a
+    plateau, at 10x the cost of the converged map on real photographs: a fresh trust
+    region shows it by falling further; below 0.1 % it only creeps)."""
     res = Residuals({})
     for factor in schedule if loss != "linear" else (1.0,):
         previous = np.inf
         for _ in range(max_restarts):
-            m, res = optimise_map(m, observations, K, loss, factor * loss_scale_px, sigmas=sigmas)
-            if res.cost >= previous * (1 - 1e-4):
+            # short solves: a fresh trust region moves further than a long creep
+            m, res = optimise_map(m, observations, K, loss, factor * loss_scale_px, max_nfev=60,
+                                  sigmas=sigmas, ftol=1e-5)
+            if res.cost >= previous * (1 - 1e-3):
                 break
             previous = res.cost
     return m, res
@@ -314,6 +317,10 @@ def solve_map(observations: Mapping[str, FrameObservations], K: np.ndarray, size
         for i in tags:
             counts[i] = counts.get(i, 0) + 1
     dropped_tags = {i: f"seen in {c} image(s) only" for i, c in counts.items() if c < min_tag_frames}
+    if dropped_tags:
+        log.info("marker map: %d tag(s) seen in %s only left out (%d observations): %s", len(dropped_tags),
+                 "one image" if min_tag_frames == 2 else f"fewer than {min_tag_frames} images",
+                 sum(counts[i] for i in dropped_tags), ", ".join(str(i) for i in sorted(dropped_tags)[:20]))
     obs = {n: {i: c for i, c in t.items() if i not in dropped_tags} for n, t in observations.items()}
     rejected: dict[str, str] = {n: "no usable markers" for n, t in obs.items() if not t}
     obs = {n: t for n, t in obs.items() if t}
@@ -322,6 +329,8 @@ def solve_map(observations: Mapping[str, FrameObservations], K: np.ndarray, size
     for n in obs:
         if n not in m.cameras:
             rejected[n] = "could not be registered to the map"
+            log.info("marker map: frame %s left out: its %d tag(s) could not register it to the map",
+                     n, len(obs[n]))
     m, res = optimise_converged(m, obs, K, loss, loss_scale_px, sigmas=sigmas)
     total = len(res.per_observation)
     dropped: dict[tuple[str, int], DroppedObservation] = {}
