@@ -6,6 +6,9 @@ frames:
   marker_frames: 200       # every locally sharp frame sharpens the map (960x540: TF corner RMS 0.12 -> 0.06 mm)
   window_s: 0.3            # the ci camera turns ~150 deg/s: a 1 s window spans half a ring
                            # and its median threshold dropped runs of sharp frames (60-100 deg gaps)
+markers:                   # 20-28 px markers: centroid edges + per-tag dilation, measured (level:
+  dilation_edge: centroid  # tt-conical VErel -0.16 -> -0.44 %); at 60-100 px (real-like renders) level
+  dilation_per_tag: true   # is 0.05-0.1 % better in scale, so video/photo use level
 sfm:
   max_image_size: 960
   max_num_features: 4096
