@@ -127,12 +127,26 @@ SOURCES: dict[str, dict[str, str]] = {
                  "`ground_truth/markers.json` and `cameras.json`.",
     },
     "bench_markers_conditions.json": {
-        "title": "Stage C under real-photo conditions",
+        "title": "Stage C under real-like conditions, held-out seeds",
         "render": "conditions",
         "doc": "docs/stages/markers.md",
-        "command": ".venv/bin/python scripts/bench_markers_conditions.py --out bench",
-        "about": "One tt-conical stills scan per condition (`--preset photo` at 2000x1500, 30 "
-                 "stills), stages A and C with the `photo` preset.",
+        "command": ".venv/bin/python scripts/bench_markers_conditions.py --seeds 100 101 102 --out OUT\n"
+                   "cp OUT/bench_markers_conditions.json bench/",
+        "about": "A tt-conical stills scan per condition and seed (`--preset photo` at 2000x1500, "
+                 "20 stills unless the condition says otherwise), stages A and C with the `photo` "
+                 "preset; each row is a condition's worst seed by |scale error|. Held out: no "
+                 "setting was chosen on these seeds (the corner model was chosen on seed 0, the "
+                 "table below).",
+    },
+    "bench_markers_conditions_tuning.json": {
+        "title": "Stage C under real-like conditions, tuning seed",
+        "render": "conditions",
+        "doc": "docs/stages/markers.md",
+        "command": ".venv/bin/python scripts/bench_markers_conditions.py --seeds 0 --out OUT\n"
+                   "cp OUT/bench_markers_conditions.json bench/bench_markers_conditions_tuning.json",
+        "about": "The same conditions on seed 0, where `markers.common_level` and the dilation "
+                 "settings were chosen (the other settings were compared with "
+                 "`--markers-option KEY=VALUE`).",
     },
     "bench_measure.json": {
         "title": "Measurement and smoothing on the ground-truth meshes",
@@ -393,14 +407,17 @@ def targets_line(targets: dict[str, Any]) -> list[str]:
 
 
 def render_conditions(data: dict[str, Any]) -> list[str]:
-    rows = [[clean(name), str(r.get("frames_used", "")), str(r.get("tags_mapped", "")),
-             num(r.get("corner_rms_rigid_mm"), 3), num(r.get("scale_error_percent"), 3, True),
-             num(r.get("planarity_rms_mm"), 3), num(r.get("frame_rms_max_px"), 2),
-             num(r.get("free_side_spread_percent"), 2), num(r.get("camera_centre_median_mm"), 2)]
-            for name, r in data.get("results", {}).items()]
-    out = table(["condition", "stills used", "tags mapped", "corner RMS, rigid mm",
-                 "scale error %", "planarity RMS mm", "max frame RMS px", "free side spread %",
-                 "camera centre median mm"], rows)
+    rows = [[clean(name), f"{r.get('pass', '')}/{r.get('seeds', '')}", str(r.get("errors", "")),
+             str(r.get("frames_used", "")), num(r.get("scale_error_percent"), 3, True),
+             num(r.get("planarity_rms_mm"), 3), num(r.get("corner_rms_rigid_mm"), 3),
+             str(r.get("observations_dropped", "")), num(r.get("frame_rms_max_px"), 2),
+             num(r.get("stage_seconds"), 1)]
+            for name, r in data.get("summary", {}).items()]
+    seeds = ", ".join(str(s) for s in data.get("seeds", []))
+    out = [f"Seeds {seeds}; markers options {clean(json.dumps(data.get('markers_options', {})))}.", ""]
+    out += table(["condition", "pass", "errors", "stills used", "scale error % (worst)",
+                  "planarity RMS mm (max)", "corner RMS, rigid mm", "observations dropped",
+                  "max frame RMS px", "stage C s"], rows)
     for key, head in (("requirements", "Requirements for real photos"),
                       ("targets_ci", "The `ci` targets, for comparison")):
         line = targets_line(data.get(key, {}))
