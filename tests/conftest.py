@@ -10,6 +10,7 @@ from __future__ import annotations
 import os
 from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 import pytest
 
@@ -19,7 +20,7 @@ def synth_scan(tmp_path_factory: pytest.TempPathFactory) -> Callable[..., Path]:
     cache_env = os.environ.get("LIMBSCAN_TEST_CACHE")
     cache = Path(cache_env) if cache_env else tmp_path_factory.mktemp("synth-cache")
 
-    def make(phantom: str = "tt-conical", preset: str = "ci", seed: int = 0, **overrides: object) -> Path:
+    def make(phantom: str = "tt-conical", preset: str = "ci", seed: int = 0, **overrides: Any) -> Path:
         from limbscan.inputs import InputFolder
         from limbscan.synth import synthesize
 
