@@ -41,7 +41,8 @@ def _distances(points: np.ndarray, mesh: trimesh.Trimesh) -> np.ndarray:
 
 
 # ------------------------------------------------------------------ backend selection
-def test_choose_backend() -> None:
+def test_choose_backend(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setenv("LIMBSCAN_CACHE", str(tmp_path / "no-cache"))  # no cache build either
     assert openmvs.choose_backend("auto", openmvs_available=False) == "builtin"
     assert openmvs.choose_backend("auto", openmvs_available=True) == "openmvs"
     assert openmvs.choose_backend("builtin", openmvs_available=True) == "builtin"
@@ -63,6 +64,7 @@ def _fake_tools(folder: Path) -> None:
 def test_find_openmvs_via_env(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.setenv("PATH", str(tmp_path / "empty"))
     monkeypatch.delenv("OPENMVS_BIN", raising=False)
+    monkeypatch.setenv("LIMBSCAN_CACHE", str(tmp_path / "no-cache"))
     assert openmvs.find_openmvs(required=False) is None
     with pytest.raises(MissingToolError):
         openmvs.find_openmvs(required=True)
@@ -93,6 +95,7 @@ def test_forcing_openmvs_without_binaries_is_one_line(tmp_path: Path, monkeypatc
                                                       ) -> None:
     monkeypatch.setenv("PATH", str(tmp_path / "empty"))
     monkeypatch.delenv("OPENMVS_BIN", raising=False)
+    monkeypatch.setenv("LIMBSCAN_CACHE", str(tmp_path / "no-cache"))
     folder, scan, _ = _scan_folder(tmp_path, [])
     config = build_config("ci", scan_overrides={"dense": {"backend": "openmvs"}})
     with pytest.raises(MissingToolError) as err, scan.building("dense"):
@@ -107,8 +110,16 @@ def test_openmvs_backend_end_to_end(tmp_path: Path, views: list[View]) -> None:
     with scan.building("dense"):
         summary = reconstruct_dense(scan, config, inspect_folder(folder))
     assert summary["backend"] == "openmvs"
+    # Measured (OpenMVS 2.3.0 from scripts/build_openmvs.sh, 2026-12-18): points RMSE 0.29 mm;
+    # mesh vertices median 0.22 mm, 90th percentile 0.76 mm. The mesh's RMSE (1.9 mm) is no
+    # measure: ReconstructMesh closes the dome's open base with coarse triangles far from it
+    # (in the pipeline the smooth stage cuts the base off).
+    points = np.asarray(o3d.io.read_point_cloud(str(scan.dense_points)).points)
+    assert len(points) > 5000
+    assert np.sqrt(np.mean(_distances(points, ground_truth_mesh()) ** 2)) < 0.6
     mesh = trimesh.load(str(scan.dense_mesh), force="mesh")
-    assert np.sqrt(np.mean(_distances(mesh.vertices, ground_truth_mesh()) ** 2)) < 1.5
+    d = _distances(mesh.vertices, ground_truth_mesh())
+    assert np.median(d) < 0.45 and np.percentile(d, 90) < 1.5
 
 
 # ------------------------------------------------------------------ view selection

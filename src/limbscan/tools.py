@@ -24,12 +24,24 @@ log = logging.getLogger(__name__)
 INSTALL_HINTS: dict[str, str] = {
     "ffmpeg": "install it with 'apt-get install -y ffmpeg' (or pip install imageio-ffmpeg)",
     "ffprobe": "install it with 'apt-get install -y ffmpeg'",
-    "DensifyPointCloud": "install OpenMVS 2.3 and put its bin folder on PATH or in OPENMVS_BIN "
-                         "(see docker/Dockerfile.openmvs), or set dense.backend: builtin",
-    "InterfaceCOLMAP": "install OpenMVS 2.3 and put its bin folder on PATH or in OPENMVS_BIN",
-    "ReconstructMesh": "install OpenMVS 2.3 and put its bin folder on PATH or in OPENMVS_BIN",
+    "DensifyPointCloud": "build OpenMVS 2.3 into the cache folder with scripts/build_openmvs.sh "
+                         "(or put its bin folder in OPENMVS_BIN or on PATH), or set "
+                         "dense.backend: builtin",
+    "InterfaceCOLMAP": "build OpenMVS 2.3 with scripts/build_openmvs.sh (or set OPENMVS_BIN)",
+    "ReconstructMesh": "build OpenMVS 2.3 with scripts/build_openmvs.sh (or set OPENMVS_BIN)",
+    "RefineMesh": "build OpenMVS 2.3 with scripts/build_openmvs.sh (or set OPENMVS_BIN)",
     "chromium": "install it with 'apt-get install -y chromium'",
 }
+
+
+def cache_dir() -> Path:
+    """limbscan's cache folder for things built on this machine (e.g. OpenMVS):
+    ``$LIMBSCAN_CACHE``, else ``$XDG_CACHE_HOME/limbscan``, else ``~/.cache/limbscan``."""
+    env = os.environ.get("LIMBSCAN_CACHE")
+    if env:
+        return Path(env).expanduser()
+    xdg = os.environ.get("XDG_CACHE_HOME")
+    return (Path(xdg).expanduser() if xdg else Path.home() / ".cache") / "limbscan"
 
 
 def find_tool(name: str, extra_dirs: Sequence[str | Path] = (), required: bool = True

@@ -10,14 +10,16 @@ from limbscan.commands import (
     calibrate,
     compare,
     demo,
+    doctor,
     measure,
     repeatability,
     run,
     study,
     synth,
     targets,
+    track,
 )
 
 COMMANDS: tuple[ModuleType, ...] = (
-    run, demo, synth, measure, compare, repeatability, study, calibrate, targets, batch,
+    run, demo, synth, measure, compare, repeatability, study, calibrate, targets, batch, doctor, track,
 )
