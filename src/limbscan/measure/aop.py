@@ -46,6 +46,7 @@ import trimesh
 
 from limbscan.errors import InputError
 from limbscan.fileio import write_text
+from limbscan.measure.levels import section_centroid
 from limbscan.measure.roi import distal_height
 from limbscan.measure.sections import _plane_offset, _section
 
@@ -141,17 +142,8 @@ def _section_loops(mesh_ax: trimesh.Trimesh, height: float, scale: float) -> lis
 
 def _centroid(loops: list[np.ndarray]) -> tuple[float, float, float]:
     """Area and centroid (x, y) of a section (holes subtract)."""
-    a = cx = cy = 0.0
-    for lp in loops:
-        x, y = lp[:, 0], lp[:, 1]
-        x1, y1 = np.roll(x, -1), np.roll(y, -1)
-        c = x * y1 - x1 * y
-        a += 0.5 * float(c.sum())
-        cx += float(((x + x1) * c).sum()) / 6.0
-        cy += float(((y + y1) * c).sum()) / 6.0
-    if abs(a) < 1e-12:
-        return 0.0, 0.0, 0.0
-    return abs(a), cx / a, cy / a
+    area, cx, cy, _ = section_centroid(loops)
+    return area, cx, cy
 
 
 def sample_aop(mesh_ax: trimesh.Trimesh, n_slices: int | None = None, n_spokes: int = 72,

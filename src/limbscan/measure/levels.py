@@ -82,22 +82,30 @@ class LevelMeasurement:
                    ml_angle_deg=float(data.get("ml_angle_deg", 0.0)))
 
 
-def _principal_widths(loops: list[np.ndarray]) -> tuple[float, float, float]:
-    """Extents along the major and minor principal axes of the section's area and the
-    major axis's angle (deg, [0, 180)). Second moments by Green's theorem over the
-    loops with their signed areas, so holes count negatively."""
-    a_tot = cx = cy = 0.0
+def section_centroid(loops: list[np.ndarray]) -> tuple[float, float, float, float]:
+    """Area, centroid (x, y) and signed area of a section's loops (Green's theorem; loops
+    of opposite orientation, holes, subtract); (0, 0, 0, 0) for a degenerate section."""
+    a = cx = cy = 0.0
     for lp in loops:
         x, y = lp[:, 0], lp[:, 1]
         x1, y1 = np.roll(x, -1), np.roll(y, -1)
         c = x * y1 - x1 * y
-        a_tot += 0.5 * float(c.sum())
+        a += 0.5 * float(c.sum())
         cx += float(((x + x1) * c).sum()) / 6.0
         cy += float(((y + y1) * c).sum()) / 6.0
-    if abs(a_tot) < 1e-12:
+    if abs(a) < 1e-12:
+        return 0.0, 0.0, 0.0, 0.0
+    return abs(a), cx / a, cy / a, a
+
+
+def _principal_widths(loops: list[np.ndarray]) -> tuple[float, float, float]:
+    """Extents along the major and minor principal axes of the section's area and the
+    major axis's angle (deg, [0, 180)). Second moments by Green's theorem over the
+    loops with their signed areas, so holes count negatively."""
+    area, cx, cy, a_tot = section_centroid(loops)
+    if area == 0.0:
         pts = np.concatenate(loops)[:, :2]
         return float(np.ptp(pts[:, 0])), float(np.ptp(pts[:, 1])), 0.0
-    cx, cy = cx / a_tot, cy / a_tot
     ixx = iyy = ixy = 0.0
     for lp in loops:
         x, y = lp[:, 0] - cx, lp[:, 1] - cy
