@@ -8,6 +8,7 @@ from types import ModuleType
 from limbscan.commands import (
     batch,
     calibrate,
+    check,
     compare,
     demo,
     doctor,
@@ -21,5 +22,5 @@ from limbscan.commands import (
 )
 
 COMMANDS: tuple[ModuleType, ...] = (
-    run, demo, synth, measure, compare, repeatability, study, calibrate, targets, batch, doctor, track,
+    run, demo, synth, measure, compare, repeatability, study, calibrate, targets, batch, doctor, track, check,
 )

@@ -83,17 +83,29 @@ def _smoothstep(x: float) -> float:
 
 
 def ring_path(rng: np.random.Generator, n_frames: int, fps: float, distance_mm: float,
-              aim_z_mm: float, jitter_mm: float = 8.0, jitter_deg: float = 1.2) -> list[Pose]:
+              aim_z_mm: float, jitter_mm: float = 8.0, jitter_deg: float = 1.2,
+              azimuth_gap_deg: float = 0.0) -> list[Pose]:
     """A continuous handheld walk: one turn per ring (low, eye level, high), with short
-    climbs between rings, at ``fps``."""
+    climbs between rings, at ``fps``.
+
+    ``azimuth_gap_deg`` > 0 leaves out a sector of that width (a side the operator never
+    walks to, e.g. a limb beside a wall): each ring then sweeps the other ``360 - gap``
+    degrees, turning back at the sector's edges (there and back, so the path stays
+    continuous); the sector is the same on every ring."""
     jit = Jitter(rng, 7)
     az0 = float(rng.uniform(0, 2 * np.pi))
     direction = 1.0 if rng.random() < 0.5 else -1.0
     transition = 0.06  # fraction of the path spent climbing between rings
+    span = 2 * np.pi - np.radians(azimuth_gap_deg)
     poses: list[Pose] = []
     for i in range(n_frames):
         u = i / max(n_frames - 1, 1)
-        az = az0 + direction * 2 * np.pi * 3.0 * u * (n_frames - 1) / n_frames
+        if azimuth_gap_deg > 0:
+            x = 3.0 * u * (n_frames - 1) / n_frames
+            sweep = x % 2.0 if x % 2.0 <= 1.0 else 2.0 - x % 2.0  # 0 -> 1 -> 0 -> 1 per ring
+            az = az0 + direction * span * sweep
+        else:
+            az = az0 + direction * 2 * np.pi * 3.0 * u * (n_frames - 1) / n_frames
         level = 0.0
         for k in (1, 2):
             level += _smoothstep((u - k / 3.0 + transition / 2) / transition)
@@ -114,14 +126,26 @@ def ring_path(rng: np.random.Generator, n_frames: int, fps: float, distance_mm: 
 
 
 def still_poses(rng: np.random.Generator, n_shots: int, distance_mm: float, aim_z_mm: float,
-                jitter_mm: float = 15.0, jitter_deg: float = 2.5) -> list[Pose]:
-    """Stills spread evenly over the three rings (a third each), with handheld scatter."""
+                jitter_mm: float = 15.0, jitter_deg: float = 2.5,
+                azimuth_gap_deg: float = 0.0) -> list[Pose]:
+    """Stills spread evenly over the three rings (a third each), with handheld scatter.
+
+    ``azimuth_gap_deg`` > 0: every ring's shots spread over ``360 - gap`` degrees, starting
+    at the first ring's start, so one sector of that width has no shot."""
     poses: list[Pose] = []
     per_ring = [n_shots // 3 + (1 if k < n_shots % 3 else 0) for k in range(3)]
+    gap = np.radians(azimuth_gap_deg)
+    start: float | None = None
     for ring, n in enumerate(per_ring):
         az0 = float(rng.uniform(0, 2 * np.pi))
+        start = az0 if start is None else start
         for k in range(n):
-            az = az0 + 2 * np.pi * k / max(n, 1) + rng.normal(0, 0.05)
+            if gap > 0:  # the rings' shots interleave, none strays into the gap
+                span = 2 * np.pi - gap
+                az = start + float(np.clip(span * (k + (ring + 0.5) / 3) / max(n, 1)
+                                           + rng.normal(0, 0.05), 0.0, span))
+            else:
+                az = az0 + 2 * np.pi * k / max(n, 1) + rng.normal(0, 0.05)
             elev = math.radians(RING_ELEVATIONS_DEG[ring] + rng.normal(0, 2.0))
             dist = distance_mm + rng.normal(0, 20.0)
             target = np.array([0.0, 0.0, aim_z_mm]) + rng.normal(0, 10.0, 3)

@@ -43,6 +43,9 @@ from limbscan.synth.render import ID_BASE, ID_LIMB, Renderer, build_scene
 log = logging.getLogger(__name__)
 
 SYNTH_PRESETS = ("ci", "video", "photo", "4k")
+_NEW_AT_DEFAULT = ("azimuth_gap_deg",)
+"""SynthConfig options that ``ground_truth/synth.json`` lists only when they differ from
+their default (scans rendered before they existed stay byte-identical)."""
 
 
 @dataclass(frozen=True)
@@ -106,6 +109,9 @@ class SynthConfig:
     shading: float = 0.0
     """Uneven light: each frame's linear light falls off by up to this fraction along a
     random direction across the image (0: none)."""
+    azimuth_gap_deg: float = 0.0
+    """A sector of this width (degrees) that the camera path leaves out, the same on every
+    ring: a capture that skips one side (0: none; :func:`limbscan.synth.cameras.ring_path`)."""
 
     @property
     def n_frames(self) -> int:
@@ -143,6 +149,8 @@ def preset_config(preset: str, **overrides: Any) -> SynthConfig:
         raise InputError("lens blur and sharpening must not be negative")
     if cfg.marker_size_mm <= 0:
         raise InputError(f"marker size {cfg.marker_size_mm} mm must be positive")
+    if not 0.0 <= cfg.azimuth_gap_deg <= 270.0:
+        raise InputError(f"azimuth gap {cfg.azimuth_gap_deg} deg is not in [0, 270]")
     return cfg
 
 
@@ -177,10 +185,12 @@ def plan_frames(cfg: SynthConfig, phantom: Phantom, seed: int) -> tuple[list[Fra
     aim = 0.42 * phantom.height_mm
     rng = np.random.default_rng([seed, 10])
     if cfg.kind == "video":
-        poses = cm.ring_path(rng, cfg.n_frames, cfg.fps, distance, aim)
+        poses = cm.ring_path(rng, cfg.n_frames, cfg.fps, distance, aim,
+                             azimuth_gap_deg=cfg.azimuth_gap_deg)
         times = [i / cfg.fps for i in range(cfg.n_frames)]
     else:
-        poses = cm.still_poses(rng, cfg.n_frames, distance, aim)
+        poses = cm.still_poses(rng, cfg.n_frames, distance, aim,
+                               azimuth_gap_deg=cfg.azimuth_gap_deg)
         times = [4.0 * i for i in range(cfg.n_frames)]
     exposure = cm.Jitter(np.random.default_rng([seed, 11]), 1, n_terms=4, f_lo=0.05, f_hi=0.4)
     records = []
@@ -335,8 +345,12 @@ def _render_into(tmp: Path, phantom: Phantom, phantom_name: str, cfg: SynthConfi
                    "mesh_volume_mm3": mesh_volume_above(phantom.mesh, roi_z)}
     write_json(folder.truth_phantom, info)
     total = time.perf_counter() - t0
+    config = dataclasses.asdict(cfg)
+    for key in _NEW_AT_DEFAULT:  # options added later are recorded only when set, so the
+        if config[key] == getattr(SynthConfig, key):  # default scans stay byte-identical
+            del config[key]
     summary = {"phantom": phantom_name, "preset": preset, "seed": seed,
-               "config": dataclasses.asdict(cfg), "frames": len(records),
+               "config": config, "frames": len(records),
                "blurred_frames": sum(r.blur_px > 0 for r in records),
                "camera_distance_mm": distance, "render_size": [rw, rh]}
     write_json(folder.truth_synth, summary)
