@@ -34,7 +34,8 @@ log = logging.getLogger(__name__)
 VIEWER_FACES = 60000
 """Triangles of the final mesh in the report's 3D view (more are reduced)."""
 
-SECTIONS = ("input", "frames", "masks", "markers", "mesh", "measurements", "timings", "warnings")
+SECTIONS = ("input", "frames", "masks", "markers", "acquisition", "mesh", "measurements", "timings",
+            "warnings")
 
 
 def _esc(value: Any) -> str:
@@ -189,6 +190,28 @@ def _levels_html(meas: dict[str, Any]) -> str:
               "<th>area (mm²)</th><th>ML width (mm)</th><th>AP width (mm)</th></tr>" + rows + "</table>")
 
 
+def _acquisition_html(scan: ScanFolder, scan_input: ScanInput | None, preset: str) -> str:
+    """``limbscan check``'s verdict from the run's own frames and marker poses."""
+    try:
+        from limbscan.check import work_section
+        from limbscan.check.plot import plot_check
+        from limbscan.config import build_config
+
+        config = build_config(preset, scan_input.info.config if scan_input else None) if preset else None
+        section = work_section(scan, config)
+        if section is None:
+            return '<p class="missing">not available</p>'
+        verdict = str(section.get("verdict", ""))
+        notes = [*section.get("reasons", []), *section.get("advice", [])]
+        items = "".join(f"<li>{_esc(t)}</li>" for t in notes)
+        return (f'<p class="{"pass" if verdict == "OK" else "fail"}"><b>{_esc(verdict)}</b></p>'
+                + (f"<ul>{items}</ul>" if items else "")
+                + _img_tag(plot_check(section), "image/png", "view coverage"))
+    except Exception as exc:  # the report never fails a run
+        log.warning("report: acquisition section left out: %s", exc)
+        return '<p class="missing">not available</p>'
+
+
 def _timing_bars(timings: dict[str, Any]) -> str:
     stages = timings.get("stages") or {}
     if not stages:
@@ -291,6 +314,9 @@ def write_report(scan: ScanFolder, scan_input: ScanInput | None = None, preset: 
                  + (_file_img(scan.markers_plot, "marker map") if "markers" in current
                     else '<p class="missing">not current</p>')
                  + "</section>")
+    parts.append('<section id="acquisition"><h2>Acquisition</h2>'
+                 + (_acquisition_html(scan, scan_input, preset) if {"frames", "markers"} <= set(current)
+                    else '<p class="missing">not current</p>') + "</section>")
     mesh_html = _mesh_section(scan.result_file("limb.ply"))
     parts.append(f'<section id="mesh"><h2>Final mesh</h2>{mesh_html}</section>')
     if meas:
