@@ -130,7 +130,7 @@ SOURCES: dict[str, dict[str, str]] = {
         "title": "Stage C under real-like conditions, held-out seeds",
         "render": "conditions",
         "doc": "docs/stages/markers.md",
-        "command": ".venv/bin/python scripts/bench_markers_conditions.py --seeds 100 101 102 --out OUT\n"
+        "command": ".venv/bin/python scripts/bench_markers_conditions.py --seeds 100 --out OUT\n"
                    "cp OUT/bench_markers_conditions.json bench/",
         "about": "A tt-conical stills scan per condition and seed (`--preset photo` at 2000x1500, "
                  "20 stills unless the condition says otherwise), stages A and C with the `photo` "
