@@ -396,3 +396,15 @@ def test_existing_output_folder_is_refused(tmp_path: Path, capsys: pytest.Captur
                      "--size", "320x180", "--duration", "0.5", "--out", str(out)]) != 0
     assert "exists" in capsys.readouterr().err
     assert (out / "keep.txt").exists()
+
+
+def test_azimuth_gap_option_from_the_command_line(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """``limbscan synth --azimuth-gap DEG``: a capture that skips one side (for ``limbscan
+    check``); a gap outside 0-270 degrees is a one-line error."""
+    out = tmp_path / "gap"
+    assert cli.main(["synth", "--phantom", "tt-conical", "--out", str(out), "--size", "320x180",
+                     "--duration", "0.1", "--azimuth-gap", "90"]) == 0
+    assert json.loads(InputFolder(out).truth_synth.read_text())["config"]["azimuth_gap_deg"] == 90.0
+    assert cli.main(["synth", "--phantom", "tt-conical", "--out", str(tmp_path / "bad"), "--size",
+                     "320x180", "--duration", "0.1", "--azimuth-gap", "300"]) != 0
+    assert "azimuth gap 300.0 deg is not in [0, 270]" in capsys.readouterr().err

@@ -70,6 +70,9 @@ def add_parser(sub: argparse._SubParsersAction, common: argparse.ArgumentParser)
     p.add_argument("--shading", type=float, default=None, metavar="DEPTH",
                    help="uneven light: each frame darkened by up to DEPTH (0-0.9) along a "
                         "random direction, e.g. 0.5")
+    p.add_argument("--azimuth-gap", type=float, default=None, metavar="DEG",
+                   help="leave a sector of DEG degrees (0-270) of the path around the limb unfilmed "
+                        "(a capture that skips one side, for limbscan check)")
     p.set_defaults(func=main)
 
 
@@ -80,7 +83,7 @@ def main(args: argparse.Namespace) -> int:
         "duration_s": args.duration, "shots": args.shots, "distortion": args.distortion,
         "blur_fraction": 0.0 if args.no_blur else args.blur_fraction, "crf": args.crf,
         "mask_every": args.mask_every, "lens_blur_px": args.lens_blur, "sharpen": args.sharpen,
-        "shading": args.shading,
+        "shading": args.shading, "azimuth_gap_deg": args.azimuth_gap,
     }
     if args.markers is not None:
         overrides["marker_dictionary"], overrides["marker_size_mm"] = args.markers
