@@ -13,7 +13,7 @@ from limbscan.markers.frames import Detections
 from limbscan.markers.geometry import FrameObservations
 from limbscan.markers.map import MarkerMap
 from limbscan.markers.optimise import MapSolution
-from limbscan.markers.solve import ScanMap
+from limbscan.markers.solve import ScanMap, planarity_rms_mm
 from limbscan.records import MarkerMapRecord, MarkerObservations, MarkerPose, TagObservation, TagPose
 
 
@@ -98,7 +98,7 @@ def build_report(m: MarkerMap, sol: MapSolution, frames: list[Path],
                           "rms_px": round(res.tag_rms(i), 4),
                           "free_side_mm": round(free_sides[i], 4) if i in free_sides else None}
                  for i in sorted(m.tags)},
-        "planarity_rms_mm": float(np.sqrt(np.mean(corners[:, 2] ** 2))),
+        "planarity_rms_mm": planarity_rms_mm(m),
         "planarity_max_mm": float(np.max(np.abs(corners[:, 2]))),
         "scale_consistency": {
             "description": "side lengths of the tags re-triangulated freely from the optimised cameras",
