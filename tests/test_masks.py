@@ -331,7 +331,9 @@ def frames_done(tmp_path_factory: pytest.TempPathFactory,
     (folder / "scan.yaml").write_text(
         scan_yaml_text(SCENE)
         + "config:\n  frames:\n    target_frames: 3\n    min_frames: 3\n    window_s: 0.1\n"
-        "  markers:\n    min_frames: 3\n")
+        # three views: a map this thin comes out 0.2 mm off flat, which stage C refuses for a
+        # scan; these tests need its poses only
+        "  markers:\n    min_frames: 3\n    max_planarity_rms_mm: 0\n")
     frames = [img for img, _ in views[:3] for _ in range(4)]
     write_video(folder / "video.mp4", frames, 12.0, (SCENE.width, SCENE.height))
     work = root / "work"
