@@ -15,7 +15,6 @@ from __future__ import annotations
 import logging
 import math
 import subprocess
-import threading
 from collections.abc import Iterator
 
 import numpy as np
@@ -69,38 +68,13 @@ def keyframe_times(info: VideoInfo) -> list[float] | None:
 
 def stream_keyframes(info: VideoInfo, size: tuple[int, int], times: list[float],
                      threads: int = 0) -> Iterator[tuple[int, np.ndarray]]:
-    """Decode only the keyframes, grey at ``size``: yields ``(source frame index, image)``."""
-    ffmpeg = find_tool("ffmpeg")
-    w, h = size
-    argv = [str(ffmpeg), "-nostdin", "-v", "error", "-threads", str(threads),
-            "-skip_frame", "nokey", "-i", str(info.path), "-vf", f"scale={w}:{h}:flags=area",
-            "-fps_mode", "passthrough", "-an", "-sn", "-f", "rawvideo", "-pix_fmt", "gray", "-"]
+    """Decode only the keyframes, grey at ``size``: yields ``(source frame index, image)``,
+    the index from each keyframe's time ``times``."""
     fps = info.fps if info.fps > 0 else 30.0
     start = times[0] if times else 0.0
-    proc = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
-    stdout, stderr = proc.stdout, proc.stderr
-    if stdout is None or stderr is None:
-        raise RuntimeError("ffmpeg pipes were not opened")
-    errors: list[bytes] = []
-    reader = threading.Thread(target=lambda: errors.append(stderr.read()), daemon=True)
-    reader.start()
-    n = 0
-    try:
-        while n < len(times):
-            buf = stdout.read(w * h)
-            if len(buf) < w * h:
-                break
-            yield round((times[n] - start) * fps), np.frombuffer(buf, np.uint8).reshape(h, w)
-            n += 1
-    finally:
-        stdout.close()
-        if proc.poll() is None:
-            proc.terminate()
-        rc = proc.wait()
-        reader.join(timeout=5)
-    if n < len(times) and rc != 0:
-        raise ToolError("ffmpeg", rc, None, b"".join(errors).decode(errors="replace").splitlines()[-3:],
-                        f"check that {info.path} plays; re-export it if it is damaged")
+    frames = stream_frames(info, size, gray=True, threads=threads, keyframes_only=True)
+    for (_, gray), t in zip(frames, times, strict=False):
+        yield round((t - start) * fps), gray
 
 
 def _steps_deg(views: list[View]) -> np.ndarray:

@@ -161,12 +161,13 @@ def select_expression(indices: Sequence[int]) -> str:
 
 def stream_frames(info: VideoInfo, size: tuple[int, int] | None = None, gray: bool = False,
                   select: Sequence[int] | None = None, log_path: Path | None = None,
-                  threads: int = 0) -> Iterator[tuple[int, np.ndarray]]:
+                  threads: int = 0, keyframes_only: bool = False) -> Iterator[tuple[int, np.ndarray]]:
     """Decode upright frames one at a time: yields ``(source frame index, image)``.
 
     ``size`` scales the frames (``(w, h)``) inside ffmpeg; ``gray`` gives 8-bit grey
     images, otherwise BGR. ``select`` decodes everything but passes on only the given
-    source frame indices (in increasing order).
+    source frame indices (in increasing order). ``keyframes_only`` decodes the keyframes
+    alone (``-skip_frame nokey``); the index is then the keyframe's ordinal.
     """
     ffmpeg = find_tool("ffmpeg")
     w, h = size or (info.width, info.height)
@@ -179,7 +180,8 @@ def stream_frames(info: VideoInfo, size: tuple[int, int] | None = None, gray: bo
         filters.append(f"select='{select_expression(wanted)}'")
     if (w, h) != (info.width, info.height):
         filters.append(f"scale={w}:{h}:flags=area")
-    argv = [str(ffmpeg), "-nostdin", "-v", "error", "-threads", str(threads), "-i", str(info.path)]
+    argv = [str(ffmpeg), "-nostdin", "-v", "error", "-threads", str(threads),
+            *(["-skip_frame", "nokey"] if keyframes_only else []), "-i", str(info.path)]
     if filters:
         argv += ["-vf", ",".join(filters)]
     argv += ["-fps_mode", "passthrough", "-an", "-sn", "-f", "rawvideo",
